@@ -1,0 +1,52 @@
+"""Draws a maze env's layout, start region and goal (and optionally a few controller episodes) to a PNG.
+
+    python scripts/draw_maze.py --out benchmarks/maze.png --episodes 5
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import gymnasium as gym
+import matplotlib.pyplot as plt
+import numpy as np
+
+import sb3_skills  # noqa: F401
+from sb3_skills.common.cli import run_main
+from sb3_skills.data.controller import WaypointController
+from sb3_skills.envs.picture import draw_maze
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="sb3_skills/PointMaze40-v0")
+    parser.add_argument("--episodes", type=int, default=0, help="controller episodes from the start region")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="maze.png")
+    args = parser.parse_args()
+
+    env = gym.make(args.env)
+    maze = env.unwrapped
+    controller = WaypointController(maze.walls, np.random.default_rng(args.seed))
+    trajectories = []
+    for episode in range(args.episodes):
+        obs, _ = env.reset(seed=args.seed + episode)
+        controller.plan(obs[:2], maze.goal)
+        positions = [obs[:2]]
+        done = False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(controller.act(obs))
+            positions.append(obs[:2])
+            done = terminated or truncated
+        trajectories.append(np.array(positions))
+    ax = draw_maze(
+        maze.walls, start=maze.start, start_range=maze.start_range, goal=maze.goal,
+        goal_radius=maze.goal_radius, trajectories=trajectories, title=args.env,
+    )
+    ax.figure.savefig(args.out, dpi=120, bbox_inches="tight")
+    plt.close(ax.figure)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    run_main(main)
