@@ -2,7 +2,8 @@
 
 import gymnasium as gym
 
-from sb3_skills.envs import PointMazeTaskEnv
+from sb3_skills.envs import PointMazeTaskEnv, SkillEnv
+from sb3_skills.skills import SkillModel, load_skills
 
 __version__ = "0.1.0"
 
@@ -13,4 +14,4 @@ if "sb3_skills/PointMaze40-v0" not in gym.registry:
         max_episode_steps=2000,
     )
 
-__all__ = ["PointMazeTaskEnv", "__version__"]
+__all__ = ["PointMazeTaskEnv", "SkillEnv", "SkillModel", "__version__", "load_skills"]

@@ -1,8 +1,10 @@
-"""Low-level env throughput: sb3_skills/PointMaze40-v0 against Gymnasium-Robotics' PointMaze_Large-v3.
+"""Low-level env throughput: sb3_skills/PointMaze40-v0 against Gymnasium-Robotics' PointMaze_Large-v3,
+and SkillEnv (a reference-size skill decoder run every low-level step) against the raw env.
 
-Both envs are made with gym.make (default wrappers) and stepped with the same uniform random actions,
-resetting at episode ends, in alternating rounds so that machine noise hits both alike; the figure is
-the median over rounds. Also measures the data-collection rate of collect_data.py.
+All envs are made with gym.make (default wrappers) and stepped with uniform random actions (skills
+for SkillEnv), resetting at episode ends, in alternating rounds so that machine noise hits all alike;
+each figure is the median over rounds. Also measures the data-collection rate of collect_data.py and
+the waypoint controller's success over 100 random start/goal pairs.
 
     python scripts/benchmark_env.py            # writes benchmarks/env_throughput.json
 """
@@ -24,18 +26,23 @@ from sb3_skills.common.cli import run_main
 from sb3_skills.common.machine import machine_description
 from sb3_skills.data.controller import WaypointController, free_cells
 from sb3_skills.data.dataset import _datasets_root, collect_dataset, make_collection_env
+from sb3_skills.envs.skill_env import SkillEnv
+from sb3_skills.skills.model import SkillConfig, SkillModel
 
 gym.register_envs(gymnasium_robotics)
 
 
 def steps_per_second(env: gym.Env, actions: np.ndarray) -> float:
+    """Low-level env steps per second (a SkillEnv step counts its ``low_level_steps``)."""
     env.reset(seed=0)
+    steps = 0
     start = time.perf_counter()
     for action in actions:
-        _, _, terminated, truncated, _ = env.step(action)
+        _, _, terminated, truncated, info = env.step(action)
+        steps += info.get("low_level_steps", 1)
         if terminated or truncated:
             env.reset()
-    return len(actions) / (time.perf_counter() - start)
+    return steps / (time.perf_counter() - start)
 
 
 def controller_success_rate(n_pairs: int, seed: int = 0) -> float:
@@ -64,14 +71,21 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/env_throughput.json")
     args = parser.parse_args()
 
-    actions = np.random.default_rng(0).uniform(-1, 1, size=(args.steps, 2)).astype(np.float32)
-    ours = gym.make("sb3_skills/PointMaze40-v0")
-    theirs = gym.make("PointMaze_Large-v3")
-    rates: dict[str, list[float]] = {"ours": [], "theirs": []}
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(args.steps, 2)).astype(np.float32)
+    # decoder weights do not change its cost: a freshly initialised model of the reference size
+    skills = SkillModel(SkillConfig(obs_dim=4, action_dim=2, method="skimo"))
+    skill_actions = rng.uniform(-1, 1, size=(args.steps // skills.config.horizon, skills.config.latent_dim))
+    envs = {
+        "ours": (gym.make("sb3_skills/PointMaze40-v0"), actions),
+        "theirs": (gym.make("PointMaze_Large-v3"), actions),
+        "skill_env": (SkillEnv(gym.make("sb3_skills/PointMaze40-v0"), skills), skill_actions.astype(np.float32)),
+    }
+    rates: dict[str, list[float]] = {name: [] for name in envs}
     for _ in range(args.rounds):
-        rates["ours"].append(steps_per_second(ours, actions))
-        rates["theirs"].append(steps_per_second(theirs, actions))
-    ours_rate, theirs_rate = float(np.median(rates["ours"])), float(np.median(rates["theirs"]))
+        for name, (env, env_actions) in envs.items():
+            rates[name].append(steps_per_second(env, env_actions))
+    ours_rate, theirs_rate, skill_rate = (float(np.median(rates[k])) for k in ("ours", "theirs", "skill_env"))
 
     with tempfile.TemporaryDirectory() as root, _datasets_root(Path(root)):
         start = time.perf_counter()
@@ -82,6 +96,8 @@ def main() -> None:
         "pointmaze40_steps_per_s": round(ours_rate),
         "gymnasium_robotics_large_steps_per_s": round(theirs_rate),
         "ratio": round(ours_rate / theirs_rate, 3),
+        "skillenv_steps_per_s": round(skill_rate),
+        "skillenv_ratio": round(skill_rate / ours_rate, 3),
         "collect_steps_per_s": round(collect_rate),
         "controller_success_rate_100_pairs": controller_success_rate(100),
         "steps_per_round": args.steps,
