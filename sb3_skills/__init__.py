@@ -4,6 +4,8 @@ import gymnasium as gym
 
 from sb3_skills.envs import PointMazeTaskEnv, SkillEnv
 from sb3_skills.skills import SkillModel, load_skills
+from sb3_skills.skimo import SkiMo
+from sb3_skills.spirl import SPiRL
 
 __version__ = "0.1.0"
 
@@ -14,4 +16,4 @@ if "sb3_skills/PointMaze40-v0" not in gym.registry:
         max_episode_steps=2000,
     )
 
-__all__ = ["PointMazeTaskEnv", "SkillEnv", "SkillModel", "__version__", "load_skills"]
+__all__ = ["PointMazeTaskEnv", "SPiRL", "SkiMo", "SkillEnv", "SkillModel", "__version__", "load_skills"]

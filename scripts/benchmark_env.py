@@ -18,10 +18,10 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
+import gymnasium_robotics
 import numpy as np
 
 import sb3_skills  # noqa: F401  (first: it silences Gymnasium-Robotics' import notice)
-import gymnasium_robotics  # noqa: E402
 from sb3_skills.common.cli import run_main
 from sb3_skills.common.machine import machine_description
 from sb3_skills.data.controller import WaypointController, free_cells

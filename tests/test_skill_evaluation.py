@@ -1,7 +1,6 @@
 """Skill evaluation: coverage, reconstruction and latent-rollout errors, and scripts/evaluate_skills.py."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path

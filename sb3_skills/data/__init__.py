@@ -7,7 +7,7 @@ from sb3_skills.data.dataset import (
     load_dataset_sampler,
     load_episodes,
 )
-from sb3_skills.data.windows import WindowSampler, Windows
+from sb3_skills.data.windows import Windows, WindowSampler
 
 __all__ = [
     "DEFAULT_DATASET_ID",

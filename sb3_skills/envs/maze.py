@@ -9,8 +9,9 @@ frame of D4RL's maze2d in which the SPiRL and SkiMo papers report positions.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from importlib import resources
-from typing import Any, Sequence
+from typing import Any
 
 import gymnasium as gym
 import mujoco

@@ -6,7 +6,7 @@ to bottom, so it looks like the layout text file.
 
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import matplotlib
 

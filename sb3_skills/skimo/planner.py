@@ -1,0 +1,206 @@
+"""MPPI-style CEM planning in skill space (DESIGN.md, "SkiMo", Acting; TD-MPC's planner, Hansen et al., 2022).
+
+The planner needs only a world model's ``encode``, ``next``, ``reward``, ``Q`` and ``pi`` (:class:`WorldModel`).
+A decision from an observation s:
+
+1. h_0 = E(s); ``n_policy`` actor trajectories z_t ~ pi(.|h_t), h_{t+1} = D(h_t, z_t);
+2. ``iterations`` times: ``n_samples`` skill sequences z_{0:T} ~ N(mean, std^2) clamped to [-0.999, 0.999];
+   value v = sum_t gamma^t R(h_t, z_t) + gamma^T min_q Q_q(h_T, pi(h_T)); the ``n_elites`` best (actor
+   trajectories included) weighted by w = exp(temperature (v - v_max)); mean <- momentum mean
+   + (1 - momentum) sum w z / sum w, std <- sqrt(sum w (z - mean')^2 / sum w) clamped to [min_std, max_std];
+3. the skill is the first of the mean (deterministic) or of an elite drawn in proportion to w plus
+   N(0, std^2) noise (exploration); the mean, shifted by one skill, warm-starts the next decision.
+
+Everything is batched over envs and candidates; only the horizon and the iterations are Python loops.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, Protocol
+
+import torch as th
+
+from sb3_skills.common.errors import UserError
+from sb3_skills.skills.distributions import SquashedDiagGaussian
+
+
+class WorldModel(Protocol):
+    """What the planner uses of a latent world model; every method accepts any leading batch shape."""
+
+    def encode(self, obs: th.Tensor) -> th.Tensor: ...
+
+    def next(self, h: th.Tensor, z: th.Tensor) -> th.Tensor: ...
+
+    def reward(self, h: th.Tensor, z: th.Tensor) -> th.Tensor: ...
+
+    def Q(self, h: th.Tensor, z: th.Tensor) -> th.Tensor: ...
+
+    def pi(self, h: th.Tensor) -> SquashedDiagGaussian: ...
+
+
+def linear_schedule(start: float, end: float, duration: int, step: int) -> float:
+    """``start`` at step 0 moving linearly to ``end`` at ``duration``, then constant."""
+    fraction = min(max(step / duration, 0.0), 1.0) if duration > 0 else 1.0
+    return (1 - fraction) * start + fraction * end
+
+
+@dataclass
+class PlannerConfig:
+    """CEM settings; the defaults are SkiMo's maze values (DESIGN.md), which are TD-MPC's except the schedules.
+
+    :param n_samples: Gaussian candidate skill sequences per iteration
+    :param n_policy: actor trajectories mixed into the candidates
+    :param horizon: planning horizon T in skills once the schedule has grown it
+    :param iterations: CEM iterations per decision
+    :param n_elites: candidates the mean and std are refitted to
+    :param temperature: w = exp(temperature (v - v_max))
+    :param momentum: weight of the previous mean in the mean update
+    :param max_std: upper clamp of the std, and its value at the first iteration
+    :param min_std: lower clamp of the std once the schedule has lowered it
+    :param horizon_start: planning horizon at env step 0
+    :param min_std_start: lower clamp of the std at env step 0
+    :param schedule_steps: env steps over which the horizon grows and the std floor falls, linearly
+    :param gamma: discount per skill of the value of a candidate
+    :param clamp: candidates are clamped to [-clamp, clamp]
+    """
+
+    n_samples: int = 512
+    n_policy: int = 25
+    horizon: int = 10
+    iterations: int = 6
+    n_elites: int = 64
+    temperature: float = 0.5
+    momentum: float = 0.1
+    max_std: float = 2.0
+    min_std: float = 0.01
+    horizon_start: int = 1
+    min_std_start: float = 0.5
+    schedule_steps: int = 1_000_000
+    gamma: float = 0.99
+    clamp: float = 0.999
+
+    def __post_init__(self) -> None:
+        if self.iterations < 1 or self.n_elites < 1:
+            raise UserError(f"The planner needs at least one iteration and one elite, got {self}.")
+        if self.n_elites > self.n_samples + self.n_policy:
+            raise UserError(
+                f"The planner's n_elites ({self.n_elites}) exceeds its {self.n_samples + self.n_policy} candidates."
+            )
+        if not 1 <= self.horizon_start <= self.horizon:
+            raise UserError(
+                f"The planner's horizon_start must be in [1, horizon={self.horizon}], got {self.horizon_start}."
+            )
+
+    @classmethod
+    def from_kwargs(cls, kwargs: dict[str, Any]) -> PlannerConfig:
+        """The config of ``kwargs``; an unknown name is a one-sentence :class:`UserError`."""
+        names = [f.name for f in fields(cls)]
+        unknown = sorted(set(kwargs) - set(names))
+        if unknown:
+            raise UserError(f"Unknown planner settings {unknown}; use {names}.")
+        return cls(**kwargs)
+
+    def horizon_at(self, env_steps: int) -> int:
+        """The planning horizon after ``env_steps`` env steps: horizon_start -> horizon (TD-MPC rounds down)."""
+        return int(linear_schedule(self.horizon_start, self.horizon, self.schedule_steps, env_steps))
+
+    def min_std_at(self, env_steps: int) -> float:
+        """The std floor after ``env_steps`` env steps: min_std_start -> min_std."""
+        return linear_schedule(self.min_std_start, self.min_std, self.schedule_steps, env_steps)
+
+
+def _sample(dist: SquashedDiagGaussian, generator: th.Generator | None) -> th.Tensor:
+    """z = tanh(mean + std * eps) with eps from ``generator`` (a reparameterised sample of ``dist``)."""
+    eps = th.randn(dist.base_mean.shape, generator=generator, device=dist.base_mean.device)
+    return th.tanh(dist.base_mean + dist.base_log_std.exp() * eps)
+
+
+class CEMPlanner:
+    """Plans skills for a batch of observations with :class:`PlannerConfig`'s CEM (module docstring).
+
+    :param model: the world model (:class:`WorldModel`)
+    :param latent_dim: size of a skill z
+    :param config: the CEM settings
+    """
+
+    def __init__(self, model: WorldModel, latent_dim: int, config: PlannerConfig | None = None) -> None:
+        self.model = model
+        self.latent_dim = latent_dim
+        self.config = config or PlannerConfig()
+
+    def _value(self, h: th.Tensor, z: th.Tensor, generator: th.Generator | None) -> th.Tensor:
+        """v = sum_t gamma^t R(h_t, z_t) + gamma^T min_q Q_q(h_T, pi(h_T)) for h (B, hdim), z (B, C, T, zdim)."""
+        gamma = self.config.gamma
+        h = h.unsqueeze(1).expand(-1, z.shape[1], -1)
+        value = th.zeros(z.shape[:2], device=z.device)
+        discount = 1.0
+        for t in range(z.shape[2]):
+            value = value + discount * self.model.reward(h, z[:, :, t])
+            h = self.model.next(h, z[:, :, t])
+            discount *= gamma
+        return value + discount * self.model.Q(h, _sample(self.model.pi(h), generator))
+
+    def _actor_trajectories(self, h: th.Tensor, horizon: int, generator: th.Generator | None) -> th.Tensor:
+        """``n_policy`` skill sequences (B, n_policy, T, zdim) rolled out with z_t ~ pi(.|h_t)."""
+        h = h.unsqueeze(1).expand(-1, self.config.n_policy, -1)
+        skills = []
+        for _ in range(horizon):
+            z = _sample(self.model.pi(h), generator).clamp(-self.config.clamp, self.config.clamp)
+            skills.append(z)
+            h = self.model.next(h, z)
+        return th.stack(skills, 2)
+
+    @th.inference_mode()
+    def plan(
+        self,
+        obs: th.Tensor,
+        env_steps: int,
+        warm_start: th.Tensor | None = None,
+        explore: bool = False,
+        generator: th.Generator | None = None,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """One decision for each of B observations.
+
+        :param obs: raw observations (B, obs_dim)
+        :param env_steps: env steps so far, for the horizon and std-floor schedules
+        :param warm_start: the means (B, horizon, zdim) returned by the previous decision, or None for a cold
+            start; zero rows are cold starts (what an episode start sets)
+        :param explore: draw an elite and add std noise (training) instead of returning the mean's first skill
+        :param generator: the source of all sampling noise (None: torch's global generator)
+        :return: skills (B, zdim) in [-1, 1], and the final means (B, horizon, zdim) to warm-start the next
+            decision (padded with zeros beyond the current planning horizon)
+        """
+        c = self.config
+        horizon, min_std = c.horizon_at(env_steps), c.min_std_at(env_steps)
+        h = self.model.encode(obs)
+        batch, device = obs.shape[0], obs.device
+        mean = th.zeros(batch, horizon, self.latent_dim, device=device)
+        if warm_start is not None:  # the previous plan shifted by one skill; its last skill restarts at 0
+            mean[:, :-1] = warm_start[:, 1:horizon]
+        std = th.full_like(mean, c.max_std)
+
+        actor_z = self._actor_trajectories(h, horizon, generator)
+        actor_value = self._value(h, actor_z, generator)
+        for _ in range(c.iterations):
+            eps = th.randn(batch, c.n_samples, horizon, self.latent_dim, generator=generator, device=device)
+            z = (mean.unsqueeze(1) + std.unsqueeze(1) * eps).clamp(-c.clamp, c.clamp)
+            z = th.cat([actor_z, z], 1)
+            value = th.cat([actor_value, self._value(h, z[:, c.n_policy :], generator)], 1)
+            elite_value, elite_index = value.topk(c.n_elites, dim=1)
+            elite_z = z[th.arange(batch, device=device)[:, None], elite_index]  # (B, K, T, zdim)
+            # w = exp(temperature (v - v_max)), normalised over the elites
+            weight = th.softmax(c.temperature * elite_value, dim=1)[:, :, None, None]
+            new_mean = (weight * elite_z).sum(1)
+            std = (weight * (elite_z - new_mean.unsqueeze(1)).pow(2)).sum(1).sqrt().clamp(min_std, c.max_std)
+            mean = c.momentum * mean + (1 - c.momentum) * new_mean
+
+        if explore:  # an elite in proportion to its weight, plus N(0, std^2) noise (TD-MPC)
+            chosen = th.multinomial(weight[:, :, 0, 0], 1, generator=generator).squeeze(1)
+            skill = elite_z[th.arange(batch, device=device), chosen, 0]
+            skill = skill + std[:, 0] * th.randn(skill.shape, generator=generator, device=device)
+        else:
+            skill = mean[:, 0]
+        plan = th.zeros(batch, c.horizon, self.latent_dim, device=device)
+        plan[:, :horizon] = mean
+        return skill.clamp(-1.0, 1.0), plan

@@ -1,0 +1,331 @@
+"""SkiMo's latent world model and the policy that acts with it (DESIGN.md, "SkiMo").
+
+The world model is TD-MPC's (Hansen et al., 2022) over skills: h = E(s), h' = D(h, z), R(h, z) (the sum of the
+H rewards of skill z), twin Q_q(h, z) with target copies, an actor pi(z | h) and SkiMo's frozen skill prior
+p(z | h). :meth:`SkillWorldModel.init_from_skills` takes E, D, the input normaliser and p from a SkiMo skill
+checkpoint and starts pi as a copy of p; without one (the flat TD-MPC baseline) everything starts from scratch,
+the normaliser comes from the observation bounds, and p is the squashed N(0, I).
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.utils import polyak_update
+from torch import nn
+
+from sb3_skills.common.errors import UserError
+from sb3_skills.skills.distributions import SquashedDiagGaussian
+from sb3_skills.skills.model import SkillConfig, SkillModel
+from sb3_skills.skills.networks import Normalizer, mlp
+from sb3_skills.skimo.planner import CEMPlanner, PlannerConfig
+
+
+class FastELU(nn.ELU):
+    """``nn.ELU`` (alpha 1) that, when no gradient is needed (planning, acting, targets), computes
+    max(x, exp(min(x, 0)) - 1) in place: the same function to float32 rounding, about twice as fast on CPU
+    (``exp`` is vectorised, the ``expm1`` inside ``nn.ELU`` is not). With gradients it is ``nn.ELU``, whose
+    backward is cheaper than that of the max."""
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        if th.is_grad_enabled() and x.requires_grad:
+            return super().forward(x)
+        return th.maximum(x, x.clamp(max=0.0).exp_().sub_(1.0))
+
+
+def bounds_normalizer(space: spaces.Box) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std mapping the finite bounds of ``space`` onto [-1, 1] (0 and 1 where a bound is infinite).
+
+    The flat baseline has no dataset statistics; the bounds are known before any data, fixed (so the model is
+    a pure function of its weights) and, for the maze, tight: position in [-0.5, 41.5], velocity in [-10, 10].
+    """
+    low, high = space.low.astype(np.float64), space.high.astype(np.float64)
+    finite = np.isfinite(low) & np.isfinite(high) & (high > low)
+    low, high = np.where(finite, low, -1.0), np.where(finite, high, 1.0)
+    return ((low + high) / 2).astype(np.float32), ((high - low) / 2).astype(np.float32)
+
+
+class SkillWorldModel(nn.Module):
+    """E, E_target, D, R, twin Q and Q_target, the actor pi and the frozen prior p, over latent states h.
+
+    Sizes default to SkiMo's maze model (MLPs of 4 x 128 ELU, h of 128 dims). The reward head has
+    ``reward_layers`` hidden layers (default 2, SkiMo: 4): the planner calls R and D at every step of every
+    candidate, so a 4-layer R would be half of the planning cost (2 layers: 30 %), and the maze reward (100 on
+    the skill that reaches the goal) is a simple function of (h, z). The output layers of R and Q start at zero
+    (TD-MPC), so untrained values are 0. Every method accepts any leading batch shape.
+
+    :param obs_dim: size of a raw observation s
+    :param latent_dim: size of a skill z (of an action for the flat baseline)
+    :param state_dim: size of h
+    :param hidden_dim: units of every hidden layer
+    :param n_layers: hidden layers of E, D, Q, pi and p
+    :param reward_layers: hidden layers of R
+    :param learned_prior: True: p(z | h) is a network (loaded from a skill checkpoint); False: p is N(0, I) squashed
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        latent_dim: int,
+        state_dim: int = 128,
+        hidden_dim: int = 128,
+        n_layers: int = 4,
+        reward_layers: int = 2,
+        learned_prior: bool = True,
+    ) -> None:
+        super().__init__()
+        self.normalizer = Normalizer(obs_dim)
+        self.encoder = mlp(obs_dim, state_dim, hidden_dim, n_layers, FastELU)
+        self.dynamics = mlp(state_dim + latent_dim, state_dim, hidden_dim, n_layers, FastELU)
+        self.reward_head = mlp(state_dim + latent_dim, 1, hidden_dim, reward_layers, FastELU)
+        self.qs = nn.ModuleList(
+            mlp(state_dim + latent_dim, 1, hidden_dim, n_layers, FastELU) for _ in range(2)
+        )
+        for head in (self.reward_head, *self.qs):
+            nn.init.zeros_(head[-1].weight)
+            nn.init.zeros_(head[-1].bias)
+        self.actor = mlp(state_dim, 2 * latent_dim, hidden_dim, n_layers, FastELU)
+        self.prior_net = (
+            mlp(state_dim, 2 * latent_dim, hidden_dim, n_layers, FastELU).requires_grad_(False)
+            if learned_prior
+            else None
+        )
+        self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
+        self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
+
+    def init_from_skills(self, skills: SkillModel) -> None:
+        """E, D and the normaliser from a SkiMo skill model (fine-tuned from here on), p frozen, pi <- p."""
+        if not skills.is_skimo:
+            raise UserError(
+                f"SkiMo needs a skimo skill checkpoint (with E and D), got a {skills.config.method} one."
+            )
+        if self.prior_net is None:
+            raise UserError("This world model has no learned prior; build it with learned_prior=True.")
+        self.normalizer.load_state_dict(skills.normalizer.state_dict())
+        self.encoder.load_state_dict(skills.encoder.state_dict())
+        self.target_encoder.load_state_dict(skills.encoder.state_dict())
+        self.dynamics.load_state_dict(skills.dynamics.state_dict())
+        self.prior_net.load_state_dict(skills.prior_net.state_dict())
+        self.actor.load_state_dict(skills.prior_net.state_dict())
+
+    @staticmethod
+    def _squashed_gaussian(params: th.Tensor) -> SquashedDiagGaussian:
+        mean, log_std = params.chunk(2, dim=-1)
+        return SquashedDiagGaussian(mean, log_std)
+
+    def encode(self, obs: th.Tensor) -> th.Tensor:
+        """h = E(s) for raw observations."""
+        return self.encoder(self.normalizer(obs))
+
+    def encode_target(self, obs: th.Tensor) -> th.Tensor:
+        """E_target(s), the Polyak copy of E that the consistency loss and the TD targets read."""
+        return self.target_encoder(self.normalizer(obs))
+
+    def next(self, h: th.Tensor, z: th.Tensor) -> th.Tensor:
+        """h' = D(h, z)."""
+        return self.dynamics(th.cat([h, z], -1))
+
+    def reward(self, h: th.Tensor, z: th.Tensor) -> th.Tensor:
+        """R(h, z): the predicted sum of the rewards of skill z from h, shape (...)."""
+        return self.reward_head(th.cat([h, z], -1)).squeeze(-1)
+
+    def Q(self, h: th.Tensor, z: th.Tensor, both: bool = False, target: bool = False) -> th.Tensor:
+        """min_q Q_q(h, z) of shape (...), or both twins stacked (2, ...); ``target`` reads Q_target."""
+        x = th.cat([h, z], -1)
+        values = th.stack([q(x).squeeze(-1) for q in (self.target_qs if target else self.qs)])
+        return values if both else values.min(0).values
+
+    def pi(self, h: th.Tensor) -> SquashedDiagGaussian:
+        """The actor pi(z | h)."""
+        return self._squashed_gaussian(self.actor(h))
+
+    def prior(self, h: th.Tensor) -> SquashedDiagGaussian:
+        """The frozen skill prior p(z | h), or the squashed N(0, I) without a learned prior."""
+        if self.prior_net is None:
+            zeros = h.new_zeros(*h.shape[:-1], self.actor[-1].out_features // 2)
+            return SquashedDiagGaussian(zeros, zeros)
+        return self._squashed_gaussian(self.prior_net(h))
+
+    def model_parameters(self) -> list[nn.Parameter]:
+        """What the model loss trains: E, D, R and the twin Q."""
+        return [
+            *self.encoder.parameters(),
+            *self.dynamics.parameters(),
+            *self.reward_head.parameters(),
+            *self.qs.parameters(),
+        ]
+
+    @th.no_grad()
+    def update_targets(self, tau: float) -> None:
+        """E_target <- (1 - tau) E_target + tau E, and the same for Q_target."""
+        polyak_update(self.encoder.parameters(), self.target_encoder.parameters(), tau)
+        polyak_update(self.qs.parameters(), self.target_qs.parameters(), tau)
+
+
+class SkiMoPolicy(BasePolicy):
+    """The world model, its optimisers and the planner; ``predict`` plans (or asks the actor).
+
+    The planner's warm start is the recurrent ``state`` of SB3's ``predict`` API: ``predict`` returns the plan
+    of each env and takes it back with ``episode_start`` (as ``evaluate_policy`` and the zoo's ``enjoy`` do), and
+    an episode start turns that env's warm start into a cold one. With ``deterministic=True`` there is no
+    exploration noise and the candidates come from a generator reseeded to ``planner_seed`` at every call, so
+    the same observation and warm start give the same skill.
+
+    The frozen skill model (decoder included, so a SkillEnv can be rebuilt from a saved SkiMo) lives here too,
+    as :attr:`skills`; its tensors travel in the model zip and ``skill_config`` rebuilds its shapes on load.
+
+    :param observation_space: raw observations (a flat Box)
+    :param action_space: skills z in [-1, 1]^latent_dim (raw actions for the flat baseline)
+    :param lr_schedule: learning rate of the model and actor optimisers
+    :param skill_config: the SkiMo skill model's :class:`SkillConfig` as a dict, which also sets the world
+        model's sizes; None for the flat baseline (no skills, no learned prior)
+    :param skills_path: the skill checkpoint the model was built from (informational)
+    :param world_model_kwargs: :class:`SkillWorldModel` sizes over those of ``skill_config`` (obs_dim and
+        latent_dim come from the spaces)
+    :param planner_kwargs: :class:`~sb3_skills.skimo.planner.PlannerConfig` fields
+    :param use_planner: plan with CEM; False acts with the actor (the skimo_no_cem ablation)
+    :param planner_seed: seed of the deterministic planner's noise
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        skill_config: dict[str, Any] | None = None,
+        skills_path: str | None = None,
+        world_model_kwargs: dict[str, Any] | None = None,
+        planner_kwargs: dict[str, Any] | None = None,
+        use_planner: bool = True,
+        planner_seed: int = 0,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__(
+            observation_space,
+            action_space,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+        )
+        self.skill_config = None if skill_config is None else SkillConfig.from_dict(skill_config)
+        self.skills_path = skills_path
+        self.world_model_kwargs = world_model_kwargs or {}
+        self.planner_kwargs = planner_kwargs or {}
+        self.use_planner = use_planner
+        self.planner_seed = planner_seed
+        self.skills: SkillModel | None = None
+        sizes: dict[str, Any] = {"learned_prior": False}
+        if self.skill_config is not None:
+            c = self.skill_config
+            self.skills = SkillModel(c).requires_grad_(False)
+            self.skills.checkpoint_path = skills_path
+            sizes = {
+                "state_dim": c.state_dim,
+                "hidden_dim": c.hidden_dim,
+                "n_layers": c.n_layers,
+                "learned_prior": True,
+            }
+        latent_dim = int(np.prod(action_space.shape))
+        known = set(inspect.signature(SkillWorldModel).parameters) - {"obs_dim", "latent_dim"}
+        if set(self.world_model_kwargs) - known:
+            raise UserError(
+                f"Unknown world model settings {sorted(set(self.world_model_kwargs) - known)}; use {sorted(known)}."
+            )
+        self.world_model = SkillWorldModel(
+            observation_space.shape[0], latent_dim, **{**sizes, **self.world_model_kwargs}
+        )
+        self.world_model.normalizer.set(*bounds_normalizer(observation_space))
+        self.planner = CEMPlanner(
+            self.world_model, latent_dim, PlannerConfig.from_kwargs(self.planner_kwargs)
+        )
+        # Env steps so far, for the planner's schedules; in the state dict, so a loaded model plans the same.
+        self.register_buffer("env_steps", th.zeros((), dtype=th.long))
+        self.model_optimizer = optimizer_class(
+            self.world_model.model_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
+        self.actor_optimizer = optimizer_class(
+            self.world_model.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
+        self._deterministic_generator = th.Generator()
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            skill_config=None if self.skill_config is None else self.skill_config.to_dict(),
+            skills_path=self.skills_path,
+            world_model_kwargs=self.world_model_kwargs,
+            planner_kwargs=self.planner_kwargs,
+            use_planner=self.use_planner,
+            planner_seed=self.planner_seed,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+        )
+        return data
+
+    def init_from_skills(self, skills: SkillModel) -> None:
+        """Copies in the skill model (frozen) and starts the world model from it (:class:`SkillWorldModel`)."""
+        assert self.skills is not None, "built without a skill_config"
+        self.skills.load_state_dict(skills.state_dict())
+        self.world_model.init_from_skills(skills)
+
+    @th.inference_mode()
+    def act(
+        self,
+        obs: th.Tensor,
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        explore: bool = False,
+        plan: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Skills (B, zdim) for raw observations (B, obs_dim), and the new warm start.
+
+        :param state: the previous warm start (B, horizon, zdim) returned by this method, or None
+        :param episode_start: (B,) bools; True rows start cold
+        :param explore: sample (training); False is deterministic
+        :param plan: plan with CEM (when ``use_planner``); False acts with the actor and returns no state
+        """
+        if not (plan and self.use_planner):
+            dist = self.world_model.pi(self.world_model.encode(obs))
+            skills = dist.sample() if explore else dist.mean_action
+            return skills.cpu().numpy(), None
+        warm_start = None
+        if state is not None:
+            warm_start = th.as_tensor(state, dtype=th.float32, device=self.device).clone()
+            if episode_start is not None:
+                warm_start[th.as_tensor(np.asarray(episode_start, dtype=bool), device=self.device)] = 0.0
+        generator = None
+        if not explore:
+            generator = self._deterministic_generator
+            if generator.device != self.device:
+                generator = self._deterministic_generator = th.Generator(self.device)
+            generator.manual_seed(self.planner_seed)
+        skills, plan_means = self.planner.plan(obs, int(self.env_steps), warm_start, explore, generator)
+        return skills.cpu().numpy(), plan_means.cpu().numpy()
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        assert isinstance(observation, th.Tensor)
+        skills, _ = self.act(observation, explore=not deterministic)
+        return th.as_tensor(skills)
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """SB3's ``predict``, with the planner's warm start as the recurrent ``state`` (class docstring)."""
+        self.set_training_mode(False)
+        obs, vectorized_env = self.obs_to_tensor(observation)
+        assert isinstance(obs, th.Tensor)
+        skills, new_state = self.act(obs, state, episode_start, explore=not deterministic)  # type: ignore[arg-type]
+        if not vectorized_env:
+            skills = skills.squeeze(0)
+        return skills, new_state

@@ -1,0 +1,13 @@
+"""Evaluates a trained model: success rate, mean return, and a maze picture of the episodes.
+
+python scripts/evaluate.py logs/spirl/sb3_skills-PointMaze40-v0_1             # final model, 10 episodes
+python scripts/evaluate.py logs/spirl/sb3_skills-PointMaze40-v0_1 --best --stochastic
+python scripts/evaluate.py model.zip --algo spirl --n-episodes 20 --picture episodes.png
+"""
+
+import sb3_skills  # noqa: F401  (registers the env ids)
+from sb3_skills.common.cli import run_main
+from sb3_skills.common.experiment import evaluate, evaluate_parser
+
+if __name__ == "__main__":
+    run_main(lambda: evaluate(evaluate_parser().parse_args()))

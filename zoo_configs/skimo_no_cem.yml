@@ -1,0 +1,43 @@
+# SkiMo without planning (the paper's "SkiMo w/o CEM" ablation): acts with the actor, in rl-baselines3-zoo format: constructor kwargs of sb3_skills.SkiMo
+# plus n_timesteps and policy. Every step count is in low-level env steps (DESIGN.md, Conventions).
+# Sources: DESIGN.md "SkiMo"; SkiMo's code, config/algo/skimo.yaml + config/skimo_maze.yaml (clvrai/skimo).
+# `skills` (the shipped SkiMo skill checkpoint) is passed by the algorithm registry, not set here.
+
+default: &default
+  n_timesteps: !!float 1.5e6      # as skimo.yml (paper: 0.78 success at 0.5M, 0.96 at 0.75M)
+  policy: SkiMoPolicy
+  learning_rate: !!float 1e-3     # skimo.yaml joint_lr / model_lr / actor_lr
+  buffer_size: 1000000            # skimo.yaml buffer_size (skill transitions)
+  learning_starts: 50000          # skimo_maze.yaml warm_up_step: 50k env steps acting with the actor
+  batch_size: 128                 # skimo_maze.yaml batch_size (sequences)
+  sequence_length: 10             # skimo.yaml n_skill: N skill transitions per sequence
+  tau: 0.01                       # skimo.yaml target_update_tau 0.99 (SkiMo keeps 0.99 of the target)
+  target_update_interval: 2       # skimo.yaml target_update_freq
+  gamma: 0.99                     # skimo.yaml rl_discount, per skill
+  train_every: 500                # skimo.yaml train_every (env steps)
+  gradient_steps: 10              # skimo.yaml train_iter
+  rho: 0.5                        # skimo.yaml scalars.rho
+  consistency_coef: 2.0           # skimo.yaml scalars.consistency (TD-MPC: 2)
+  reward_coef: 0.5                # skimo.yaml scalars.hl_reward (TD-MPC: 0.5)
+  value_coef: 0.1                 # skimo.yaml scalars.hl_value (TD-MPC: 0.1)
+  target_kl: 3.0                  # skimo_maze.yaml target_divergence
+  kl_coef_init: 1.0               # skimo.yaml alpha_init
+  kl_coef_lr: !!float 3e-4        # skimo.yaml alpha_lr
+  max_grad_norm: 100.0            # skimo.yaml grad_clip
+  use_planner: false              # the ablation: act with the actor pi(z | h), no CEM
+  planner_kwargs:
+    n_samples: 512                # skimo.yaml num_sample_traj
+    n_policy: 25                  # skimo.yaml num_policy_traj
+    horizon: 10                   # skimo.yaml n_skill: planning horizon in skills once grown
+    iterations: 6                 # skimo.yaml cem_iter
+    n_elites: 64                  # skimo.yaml num_elites
+    temperature: 0.5              # skimo.yaml cem_temperature
+    momentum: 0.1                 # skimo.yaml cem_momentum
+    max_std: 2.0                  # DESIGN.md: std clamped to [floor, 2] (TD-MPC)
+    min_std: 0.01                 # skimo_maze.yaml min_std: final std floor
+    min_std_start: 0.5            # skimo.yaml max_std: initial std floor
+    horizon_start: 1              # DESIGN.md: horizon grows 1 -> 10
+    schedule_steps: 1000000       # skimo_maze.yaml horizon_step and std_step
+
+sb3_skills/PointMaze40-v0:
+  <<: *default
