@@ -299,7 +299,7 @@ def train_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         description="Trains an algorithm on the maze task (rl-baselines3-zoo flags; every count is in env steps).",
     )
-    parser.add_argument("--algo", default="spirl", choices=sorted(ALGOS), help="algorithm (default: spirl)")
+    parser.add_argument("--algo", default="skimo", choices=sorted(ALGOS), help="algorithm (default: skimo)")
     parser.add_argument("--env", default=DEFAULT_ENV, help=f"Gymnasium env id (default: {DEFAULT_ENV})")
     parser.add_argument(
         "-n",

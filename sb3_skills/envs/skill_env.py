@@ -32,6 +32,7 @@ class SkillDecoderFastPath:
         self._skill_part = self._first_b.copy()
         self._layers = [np.ascontiguousarray(np.vstack([w, b[None]]), dtype=np.float32) for w, b in rest]
         self._hidden = [np.ones(w.shape[0], dtype=np.float32) for w in self._layers]
+        self._hidden_values = [h[:-1] for h in self._hidden]  # views without the constant 1
         self._negative = [np.empty(w.shape[0], dtype=np.float32) for w in self._layers]
         self._output = np.empty(self._layers[-1].shape[1], dtype=np.float32)
 
@@ -40,21 +41,16 @@ class SkillDecoderFastPath:
         self._skill_part += self._first_b
 
     def __call__(self, state: np.ndarray) -> np.ndarray:
-        x = self._hidden[0]
-        np.asarray(state, dtype=np.float32).dot(self._state_w, out=x[:-1])
-        x[:-1] += self._skill_part
-        for i, weight in enumerate(self._layers):
+        values = self._hidden_values[0]
+        np.asarray(state, dtype=np.float32).dot(self._state_w, out=values)
+        values += self._skill_part
+        last = len(self._layers) - 1
+        for i, (x, weight, negative) in enumerate(zip(self._hidden, self._layers, self._negative)):
             # ELU(x) = max(x, expm1(min(x, 0))), since expm1(x) > x for x < 0: three ufuncs, in place
-            negative = self._negative[i]
             np.minimum(x, 0.0, out=negative)
             np.expm1(negative, out=negative)
             np.maximum(x, negative, out=x)
-            if i + 1 < len(self._layers):
-                out = self._hidden[i + 1]
-                x.dot(weight, out=out[:-1])
-                x = out
-            else:
-                x.dot(weight, out=self._output)
+            x.dot(weight, out=self._output if i == last else self._hidden_values[i + 1])
         return np.tanh(self._output)
 
 
