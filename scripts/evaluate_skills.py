@@ -19,7 +19,7 @@ import sb3_skills  # noqa: F401
 from sb3_skills.common.cli import run_main
 from sb3_skills.data import DEFAULT_DATASET_ID, load_dataset_sampler
 from sb3_skills.envs.picture import draw_maze
-from sb3_skills.skills.checkpoint import load_skills
+from sb3_skills.skills.checkpoint import atomic_write_bytes, load_skills
 from sb3_skills.skills.evaluation import evaluate_skills
 
 
@@ -56,7 +56,7 @@ def main() -> None:
     json_path = out_dir / "skills.json"
     entries = json.loads(json_path.read_text()) if json_path.exists() else {}
     entries[name] = result
-    json_path.write_text(json.dumps(entries, indent=2, sort_keys=True) + "\n")
+    atomic_write_bytes(json_path, (json.dumps(entries, indent=2, sort_keys=True) + "\n").encode())
     print(json.dumps({name: result}, indent=2))
 
 

@@ -7,8 +7,11 @@
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 from sb3_skills.common.cli import run_main
+from sb3_skills.common.machine import machine_description
 from sb3_skills.common.plots import load_eval_curve, plot_eval_curves
 
 
@@ -17,12 +20,24 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", help="run folders (LOG_FOLDER/ALGO/ENV_N)")
     parser.add_argument("--out", default="learning_curves.png")
     parser.add_argument("--title", default=None)
+    parser.add_argument("--json", default=None, help="also write the curves' numbers to this JSON file")
     args = parser.parse_args()
     curves = [load_eval_curve(run) for run in args.runs]
     plot_eval_curves(curves, args.out, args.title)
     for curve in curves:
         print(f"{curve.label}: final success {curve.success_rate[-1]:.2f} at {curve.env_steps[-1]} env steps, "
               f"best {curve.success_rate.max():.2f}")
+    if args.json:
+        summary = {
+            curve.label: {
+                "env_steps": curve.env_steps.tolist(),
+                "success_rate": curve.success_rate.tolist(),
+                "mean_return": curve.mean_return.tolist(),
+                "machine": machine_description(),
+            }
+            for curve in curves
+        }
+        Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {args.out}")
 
 

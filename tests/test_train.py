@@ -147,7 +147,7 @@ def test_env_step_callbacks_continue_from_the_current_step(setup):
     model.learn(200, callback=[evaluation, checkpoints], reset_num_timesteps=False)
     assert evaluation.timesteps == [300, 400]
     assert list(np.load(tmp_path / "evaluations.npz")["timesteps"]) == [300, 400]
-    assert sorted(p.name for p in tmp_path.glob("rl_model_*")) == [
+    assert sorted(p.name for p in tmp_path.glob("rl_model_*_steps.zip")) == [
         "rl_model_300_steps.zip",
         "rl_model_400_steps.zip",
     ]
@@ -341,6 +341,7 @@ def test_errors_reach_the_user_as_one_line(setup, capsys):
     assert capsys.readouterr().err.splitlines() == [
         "error: -n/--n-timesteps must be a positive number of env steps, got 0."
     ]
-    with pytest.raises(SystemExit) as exit_info:
-        train_parser().parse_args(["--algo", "nope"])
-    assert exit_info.value.code == 2 and "invalid choice: 'nope'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:  # --algo is checked by the registry, not by argparse
+        run_main(lambda: run(["--algo", "nope"]))
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.startswith("error: Unknown algorithm 'nope'; choose one of")

@@ -12,11 +12,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_skills.common.errors import check_finite
 from sb3_skills.skills.checkpoint import atomic_write_bytes
 
 
@@ -27,8 +30,32 @@ def save_model_atomic(model: BaseAlgorithm, path: str | Path) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
+RESUME_FILE = "resume.yml"
+
+
+class FiniteCheckCallback(BaseCallback):
+    """Stops training with :class:`~sb3_skills.common.errors.NonFiniteError` at the first NaN or infinite
+    observation or reward of the training env, before it reaches the replay buffer."""
+
+    def _on_step(self) -> bool:
+        new_obs = self.locals["new_obs"]
+        observations = new_obs if isinstance(new_obs, dict) else {"": new_obs}
+        for key, value in observations.items():
+            check_finite(self.num_timesteps, **{f"an observation{key and ' ' + key}": value})
+        check_finite(self.num_timesteps, **{"a reward": self.locals["rewards"]})
+        return True
+
+
 class EnvStepCheckpointCallback(BaseCallback):
-    """Saves ``save_path/rl_model_<env steps>_steps.zip`` every ``save_freq`` env steps (zoo naming)."""
+    """Saves a checkpoint at the first rollout boundary after every ``save_freq`` env steps, and at the end of
+    training, holding everything ``train.py --resume`` needs (zoo naming):
+
+    ``rl_model_<steps>_steps.zip`` (the model with its optimisers, KL coefficients and env-step and update
+    counters), ``rl_model_replay_buffer_<steps>_steps.pkl`` (SB3's ``save_replay_buffer``; only the newest is
+    kept) and, last, :data:`RESUME_FILE`, which names the two and records how many lines each ``*.csv`` log
+    of ``save_path`` had. Every file is written atomically and the older buffer is deleted only after
+    ``resume.yml`` names the newer one, so a kill at any moment leaves a whole checkpoint to resume from.
+    """
 
     def __init__(
         self, save_freq: int, save_path: str | Path, name_prefix: str = "rl_model", verbose: int = 0
@@ -41,14 +68,40 @@ class EnvStepCheckpointCallback(BaseCallback):
     def _on_training_start(self) -> None:
         self._next_save = (self.model.num_timesteps // self.save_freq + 1) * self.save_freq
 
-    def _on_step(self) -> bool:
+    # Between rollouts, not in _on_step: there the newest transition is not yet in the replay buffer, and the
+    # updates of the rollout are still to come, so a run resumed from there would lose both.
+    def _on_rollout_start(self) -> None:
         if self.num_timesteps >= self._next_save:
-            path = self.save_path / f"{self.name_prefix}_{self.num_timesteps}_steps.zip"
-            save_model_atomic(self.model, path)
-            if self.verbose:
-                print(f"Saving model checkpoint to {path}")
+            self.save()
             self._next_save = (self.num_timesteps // self.save_freq + 1) * self.save_freq
+
+    def _on_step(self) -> bool:
         return True
+
+    def _on_training_end(self) -> None:
+        self._on_rollout_start()
+
+    def save(self) -> None:
+        steps = self.num_timesteps
+        model_path = self.save_path / f"{self.name_prefix}_{steps}_steps.zip"
+        state: dict[str, Any] = {"env_steps": steps, "model": model_path.name, "replay_buffer": None}
+        if isinstance(self.model, OffPolicyAlgorithm) and self.model.replay_buffer is not None:
+            buffer_path = self.save_path / f"{self.name_prefix}_replay_buffer_{steps}_steps.pkl"
+            data = io.BytesIO()
+            self.model.save_replay_buffer(data)
+            atomic_write_bytes(buffer_path, data.getvalue())
+            state["replay_buffer"] = buffer_path.name
+        save_model_atomic(self.model, model_path)
+        state["csv_lines"] = {}
+        for log in sorted(self.save_path.glob("*.csv")):
+            with open(log, "rb") as f:
+                state["csv_lines"][log.name] = sum(1 for _ in f)
+        atomic_write_bytes(self.save_path / RESUME_FILE, yaml.safe_dump(state, sort_keys=False).encode())
+        for old in self.save_path.glob(f"{self.name_prefix}_replay_buffer_*_steps.pkl"):
+            if old.name != state["replay_buffer"]:
+                old.unlink()
+        if self.verbose:
+            print(f"Saving model checkpoint to {model_path}")
 
 
 class EnvStepEvalCallback(BaseCallback):
@@ -87,6 +140,20 @@ class EnvStepEvalCallback(BaseCallback):
         self.results: list[list[float]] = []
         self.ep_lengths: list[list[int]] = []
         self.successes: list[list[bool]] = []
+
+    def continue_from(self, env_steps: int) -> None:
+        """Takes up the evaluations in ``log_path/evaluations.npz`` up to ``env_steps`` (a resumed run)."""
+        assert self.log_path is not None
+        path = self.log_path / "evaluations.npz"
+        if not path.is_file():
+            return
+        with np.load(path) as data:
+            keep = data["timesteps"] <= env_steps
+            self.timesteps = data["timesteps"][keep].tolist()
+            self.results = data["results"][keep].tolist()
+            self.ep_lengths = data["ep_lengths"][keep].tolist()
+            self.successes = data["successes"][keep].tolist()
+        self.best_mean_reward = max((float(np.mean(r)) for r in self.results), default=-np.inf)
 
     def _on_training_start(self) -> None:
         self._next_eval = (self.model.num_timesteps // self.eval_freq + 1) * self.eval_freq

@@ -4,12 +4,13 @@ A thin front end on SB3 pieces, with rl-baselines3-zoo's flags, config files and
 with the low-level env step as the unit of ``-n``, ``--eval-freq``, ``--save-freq``, the progress bar and
 every logged x-axis. A run writes into ``LOG_FOLDER/ALGO/ENV_N/``:
 
-- ``<ENV>.zip`` (final model), ``best_model.zip`` (best evaluation), ``rl_model_<steps>_steps.zip``
-  (``--save-freq`` checkpoints), all written atomically;
+- ``<ENV>.zip`` (final model), ``best_model.zip`` (best evaluation), and the ``--save-freq`` checkpoints
+  that ``--resume`` continues from: ``rl_model_<steps>_steps.zip``, the newest
+  ``rl_model_replay_buffer_<steps>_steps.pkl`` and ``resume.yml``; all written atomically;
 - ``config.yml`` (algo, env, seed, n_timesteps, skills, the merged hyperparameters), ``args.yml`` (the
   flags), ``command.txt`` (the command line);
 - ``0.monitor.csv`` (Monitor of the low-level env: episode lengths in env steps, ``is_success``);
-- ``evaluations.npz``, ``progress.csv`` and TensorBoard events.
+- ``evaluations.npz``, ``progress.csv`` (``progress_from_<steps>.csv`` after a resume) and TensorBoard events.
 """
 
 from __future__ import annotations
@@ -31,15 +32,23 @@ import numpy as np
 import torch as th
 import yaml
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.logger import configure
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output_format
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_skills.common.callbacks import EnvStepCheckpointCallback, EnvStepEvalCallback, save_model_atomic
+from sb3_skills.common.callbacks import (
+    RESUME_FILE,
+    EnvStepCheckpointCallback,
+    EnvStepEvalCallback,
+    FiniteCheckCallback,
+    save_model_atomic,
+)
 from sb3_skills.common.env_steps import EnvStepProgressBar
-from sb3_skills.common.errors import UserError
+from sb3_skills.common.errors import NonFiniteError, UserError
 from sb3_skills.common.registry import ALGOS, AlgoSpec, get_algo
 from sb3_skills.envs.picture import draw_maze
 from sb3_skills.envs.skill_env import SkillEnv
@@ -227,18 +236,19 @@ def make_env(
     n_envs: int,
     seed: int,
     monitor_dir: Path | None = None,
+    append: bool = False,
 ) -> VecEnv:
     """A DummyVecEnv of ``env_id``, each wrapped in a Monitor, and in a SkillEnv for skill algorithms.
 
     The Monitor wraps the low-level env, so its episode lengths (CSV, ``rollout/ep_len_mean``, evaluation)
-    are in env steps; it also records ``is_success``.
+    are in env steps; it also records ``is_success``. ``append`` continues existing Monitor CSVs.
     """
     return make_vec_env(
         env_id,
         n_envs=n_envs,
         seed=seed,
         monitor_dir=None if monitor_dir is None else str(monitor_dir),
-        monitor_kwargs={"info_keywords": ("is_success",)},
+        monitor_kwargs={"info_keywords": ("is_success",), "override_existing": not append},
         wrapper_class=SkillEnv if spec.uses_skill_env else None,  # type: ignore[arg-type]
         wrapper_kwargs={"skills": skills} if spec.uses_skill_env else None,
     )
@@ -277,6 +287,47 @@ def new_run_folder(log_folder: str | Path, algo: str, env_id: str) -> Path:
             run_id += 1
 
 
+def _first_missing(path: Path) -> Path | None:
+    """The outermost folder of ``path`` that does not exist yet (None: it all exists)."""
+    missing = None
+    for folder in (path, *path.parents):
+        if folder.exists():
+            break
+        missing = folder
+    return missing
+
+
+def load_model(spec: AlgoSpec, path: Path, **kwargs: Any) -> BaseAlgorithm:
+    """``spec.algo_class.load(path, **kwargs)``; a file that is no such model is a one-sentence error."""
+    try:
+        return spec.algo_class.load(path, **kwargs)
+    except UserError:
+        raise
+    except Exception as err:  # zipfile, pickle, torch and KeyError of a foreign or damaged zip
+        reason = " ".join(str(err).split()) or type(err).__name__
+        raise UserError(f"{path} is not a readable {spec.name} model ({reason}).") from None
+
+
+def truncate_lines(path: Path, n_lines: int) -> None:
+    """Keeps the first ``n_lines`` lines of a text file (atomically)."""
+    with open(path, "rb") as f:
+        lines = f.readlines()[:n_lines]
+    atomic_write_bytes(path, b"".join(lines))
+
+
+def end_interrupted_episodes(buffer: ReplayBuffer) -> None:
+    """Marks the newest transition of each env that did not end its episode as truncated (time-limit like).
+
+    A resumed run starts new episodes, so no sequence or bootstrap may join the old and the new one.
+    """
+    if buffer.size() == 0:
+        return
+    last = (buffer.pos - 1) % buffer.buffer_size
+    cut = buffer.dones[last] == 0
+    buffer.dones[last, cut] = 1
+    buffer.timeouts[last, cut] = 1
+
+
 def _plain(value: Any) -> Any:
     """A YAML-safe copy: tuples become lists, classes their dotted names."""
     if isinstance(value, dict):
@@ -299,7 +350,9 @@ def train_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         description="Trains an algorithm on the maze task (rl-baselines3-zoo flags; every count is in env steps).",
     )
-    parser.add_argument("--algo", default="skimo", choices=sorted(ALGOS), help="algorithm (default: skimo)")
+    parser.add_argument(
+        "--algo", default="skimo", help=f"algorithm: {', '.join(sorted(ALGOS))} (default: skimo)"
+    )
     parser.add_argument("--env", default=DEFAULT_ENV, help=f"Gymnasium env id (default: {DEFAULT_ENV})")
     parser.add_argument(
         "-n",
@@ -325,7 +378,15 @@ def train_parser() -> argparse.ArgumentParser:
         default=-1,
         help="save a checkpoint every this many env steps; <= 0 disables (default: -1)",
     )
-    parser.add_argument("-i", "--trained-agent", default=None, help="model zip to continue training from")
+    parser.add_argument(
+        "-i", "--trained-agent", default=None, help="model zip to start from, in a new run folder (zoo)"
+    )
+    parser.add_argument(
+        "--resume",
+        default=None,
+        metavar="RUN_FOLDER",
+        help="continue a killed run from its last --save-freq checkpoint, with its own flags and counters",
+    )
     parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto)")
     parser.add_argument(
         "-params",
@@ -378,8 +439,60 @@ def build_model(
         ) from None
 
 
+# Flags that a resumed run takes from its command line; every other one comes from the run's args.yml
+RUNTIME_FLAGS = ("device", "num_threads", "progress", "verbose")
+
+
+def resumed_args(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[str, Any]]:
+    """The saved flags of the run ``args.resume``, with this command's runtime flags, and its resume state."""
+    run_dir = Path(args.resume)
+    if not (run_dir / "config.yml").is_file() or not (run_dir / "args.yml").is_file():
+        raise UserError(f"{run_dir} is not a run folder (it has no config.yml and args.yml).")
+    defaults = vars(train_parser().parse_args([]))
+    own = [k for k in vars(args) if k not in (*RUNTIME_FLAGS, "resume")]
+    given = sorted(k for k in own if getattr(args, k) != defaults[k])
+    if given:
+        flags = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise UserError(f"--resume continues a run with its own flags, so drop {flags}.")
+    resume_file = run_dir / RESUME_FILE
+    try:
+        config = yaml.safe_load((run_dir / "config.yml").read_text())
+        saved = yaml.safe_load((run_dir / "args.yml").read_text())
+        state = yaml.safe_load(resume_file.read_text()) if resume_file.is_file() else None
+        final = run_dir / f"{env_name(config['env'])}.zip"
+    except (yaml.YAMLError, KeyError, TypeError) as err:
+        reason = " ".join(str(err).split())
+        raise UserError(
+            f"The run folder {run_dir} has an unreadable config.yml, args.yml or {RESUME_FILE} ({reason})."
+        ) from None
+    if final.is_file():
+        raise UserError(
+            f"The run {run_dir} has finished (it has {final.name}); start a new one with -i {final}."
+        )
+    if state is None:
+        raise UserError(
+            f"The run {run_dir} has no checkpoint to resume from (it ran without --save-freq, or was killed "
+            f"before its first one)."
+        )
+    for key in ("model", "replay_buffer"):
+        if state.get(key) is not None and not (run_dir / state[key]).is_file():
+            raise UserError(f"The checkpoint file {run_dir / state[key]} named by {resume_file} is missing.")
+    flags = {**defaults, **saved, **{k: getattr(args, k) for k in RUNTIME_FLAGS}}
+    flags.update(resume=str(run_dir), seed=config["seed"])
+    return argparse.Namespace(**flags), state
+
+
 def train(args: argparse.Namespace) -> Path:
-    """Runs one training as scripts/train.py describes and returns its run folder."""
+    """Runs one training as scripts/train.py describes and returns its run folder.
+
+    ``--resume RUN_FOLDER`` continues that run from its last checkpoint (:class:`EnvStepCheckpointCallback`):
+    the model with its optimisers and counters, the replay buffer (whose interrupted episodes end there), the
+    run's flags and config; the CSV logs are cut back to the checkpoint and continued, the evaluations too,
+    and the env starts new episodes, seeded with the seed plus the checkpoint's env steps.
+    """
+    state = None
+    if args.resume is not None:
+        args, state = resumed_args(args)
     spec = get_algo(args.algo)
     check_env_id(args.env)
     device = str(resolve_device(args.device))
@@ -401,10 +514,15 @@ def train(args: argparse.Namespace) -> Path:
         raise UserError(f"n_envs must be a positive integer, got {n_envs!r}.")
     policy, kwargs = prepare_hyperparameters(spec, hyperparams)
     seed = args.seed if args.seed is not None else int(np.random.randint(2**31 - 1))
-    set_random_seed(seed)
+    env_seed = seed if state is None else seed + state["env_steps"]
+    set_random_seed(env_seed)
 
     model: BaseAlgorithm | None = None
-    if args.trained_agent is not None:
+    if state is not None:
+        run_dir = Path(args.resume)
+        model = load_model(spec, run_dir / state["model"], device=device)
+        model.set_random_seed(env_seed)
+    elif args.trained_agent is not None:
         agent = Path(args.trained_agent)
         if agent.suffix != ".zip" or not agent.is_file():
             raise UserError(f"The trained agent {agent} is not an existing .zip model file.")
@@ -414,64 +532,126 @@ def train(args: argparse.Namespace) -> Path:
             )
         # as the zoo: the config's hyperparameters replace the saved ones, except the policy's
         load_kwargs = {k: v for k, v in kwargs.items() if k != "policy_kwargs"}
-        model = spec.algo_class.load(agent, device=device, seed=seed, **load_kwargs)
+        model = load_model(spec, agent, device=device, seed=seed, **load_kwargs)
     if spec.takes_skills and model is not None:
         skills = model.skills  # type: ignore[attr-defined]
     else:
         skills = load_algo_skills(spec, args.skills)
 
-    run_dir = new_run_folder(args.log_folder, spec.name, args.env)
-    env = make_env(spec, args.env, skills, n_envs, seed, monitor_dir=run_dir)
-    if model is None:
+    made = None
+    if state is None:
+        made = _first_missing(Path(args.log_folder) / spec.name)
         try:
-            model = build_model(spec, policy, env, skills, seed, device, args.verbose, kwargs)
-        except UserError:
-            shutil.rmtree(run_dir)  # holds only the new Monitor file
-            raise
-    else:
-        model.set_env(env)
-    formats = ["stdout", "csv", "tensorboard"] if args.verbose else ["csv", "tensorboard"]
-    model.set_logger(configure(str(run_dir), formats))
-    write_yaml(
-        run_dir / "config.yml",
-        {
-            "algo": spec.name,
-            "env": args.env,
-            "seed": seed,
-            "n_timesteps": n_timesteps,
-            "skills": None if skills is None else skills.checkpoint_path,
-            "trained_agent": args.trained_agent,
-            "hyperparams": {k: v for k, v in sorted(hyperparams.items()) if k != "n_timesteps"},
-        },
-    )
-    write_yaml(run_dir / "args.yml", dict(sorted(vars(args).items())))
-    command = " ".join(getattr(sys, "orig_argv", sys.argv)) + "\n"
-    atomic_write_bytes(run_dir / "command.txt", command.encode())
-    if args.verbose:
-        print(f"Log path: {run_dir}")
-
-    # SB3's own bar (progress_bar=True) advances per env.step, i.e. per skill; this one per env step
-    callbacks: list[BaseCallback] = [EnvStepProgressBar()] if args.progress else []
-    if args.eval_freq > 0:
-        eval_env = make_env(spec, args.env, skills, 1, seed + 1_000)
-        callbacks.append(
-            EnvStepEvalCallback(
-                eval_env,
-                args.eval_freq,
-                args.eval_episodes,
-                log_path=run_dir,
-                best_model_save_path=run_dir,
-                verbose=args.verbose,
-            )
+            run_dir = new_run_folder(args.log_folder, spec.name, args.env)
+        except OSError as err:
+            raise UserError(f"The log folder {args.log_folder} cannot be written ({err.strerror}).") from None
+    try:
+        model, callbacks = _prepare_run(
+            args, spec, model, policy, kwargs, hyperparams, skills, seed, env_seed, device, run_dir, state
         )
-    if args.save_freq > 0:
-        callbacks.append(EnvStepCheckpointCallback(args.save_freq, run_dir, verbose=args.verbose))
-    model.learn(n_timesteps, callback=callbacks)
+    except BaseException:
+        if state is None:
+            shutil.rmtree(made or run_dir)  # a half-made run folder, and the folders made for it
+        raise
+    remaining = n_timesteps if state is None else n_timesteps - model.num_timesteps
+    try:
+        if remaining > 0:
+            model.learn(remaining, callback=callbacks, reset_num_timesteps=state is None)
+    except NonFiniteError as err:
+        if (run_dir / RESUME_FILE).is_file():
+            steps = yaml.safe_load((run_dir / RESUME_FILE).read_text())["env_steps"]
+            kept = f"{run_dir} keeps its last good checkpoint, of {steps} env steps, for --resume"
+        else:
+            kept = f"{run_dir} has no checkpoint (train with --save-freq to keep one)"
+        raise UserError(
+            f"Training stopped: {err.what} became {err.value} at env step {err.env_step}; {kept}."
+        ) from None
     final = run_dir / f"{env_name(args.env)}.zip"
     save_model_atomic(model, final)
     if args.verbose:
         print(f"Saved the final model to {final} after {model.num_timesteps} env steps")
     return run_dir
+
+
+def _prepare_run(
+    args: argparse.Namespace,
+    spec: AlgoSpec,
+    model: BaseAlgorithm | None,
+    policy: str,
+    kwargs: dict[str, Any],
+    hyperparams: dict[str, Any],
+    skills: SkillModel | None,
+    seed: int,
+    env_seed: int,
+    device: str,
+    run_dir: Path,
+    state: dict[str, Any] | None,
+) -> tuple[BaseAlgorithm, list[BaseCallback]]:
+    """The model on its env, its logger, the run folder's files and the callbacks of a new or resumed run."""
+    n_envs = hyperparams.get("n_envs", 1)
+    if state is not None:  # cut the logs back to the checkpoint, then continue them
+        for name, n_lines in state.get("csv_lines", {}).items():
+            if (run_dir / name).is_file():
+                truncate_lines(run_dir / name, n_lines)
+    env = make_env(spec, args.env, skills, n_envs, env_seed, monitor_dir=run_dir, append=state is not None)
+    if model is None:
+        model = build_model(spec, policy, env, skills, seed, device, args.verbose, kwargs)
+    else:
+        model.set_env(env)
+    if state is not None and state.get("replay_buffer") is not None:
+        assert isinstance(model, OffPolicyAlgorithm)
+        model.load_replay_buffer(run_dir / state["replay_buffer"])
+        assert model.replay_buffer is not None
+        end_interrupted_episodes(model.replay_buffer)
+    # as pretrain.py: a resumed run logs to its own CSV, after progress.csv cut back to the checkpoint
+    csv_name = "progress.csv" if state is None else f"progress_from_{state['env_steps']}.csv"
+    formats = [CSVOutputFormat(str(run_dir / csv_name)), make_output_format("tensorboard", str(run_dir))]
+    if args.verbose:
+        formats.append(make_output_format("stdout", str(run_dir)))
+    model.set_logger(Logger(str(run_dir), formats))
+    command = " ".join(getattr(sys, "orig_argv", sys.argv)) + "\n"
+    if state is None:
+        write_yaml(
+            run_dir / "config.yml",
+            {
+                "algo": spec.name,
+                "env": args.env,
+                "seed": seed,
+                "n_timesteps": hyperparams["n_timesteps"],
+                "skills": None if skills is None else skills.checkpoint_path,
+                "trained_agent": args.trained_agent,
+                "hyperparams": {k: v for k, v in sorted(hyperparams.items()) if k != "n_timesteps"},
+            },
+        )
+        write_yaml(run_dir / "args.yml", dict(sorted(vars(args).items())))
+        atomic_write_bytes(run_dir / "command.txt", command.encode())
+    else:
+        earlier = (run_dir / "command.txt").read_bytes()
+        atomic_write_bytes(run_dir / "command.txt", earlier + command.encode())
+    if args.verbose:
+        resumed = "" if state is None else f", resumed at {model.num_timesteps} env steps"
+        print(f"Log path: {run_dir}{resumed}")
+
+    # SB3's own bar (progress_bar=True) advances per env.step, i.e. per skill; this one per env step
+    callbacks: list[BaseCallback] = [FiniteCheckCallback()]
+    if args.progress:
+        callbacks.append(EnvStepProgressBar())
+    if args.eval_freq > 0:
+        eval_env = make_env(spec, args.env, skills, 1, seed + 1_000)
+        evaluation = EnvStepEvalCallback(
+            eval_env,
+            args.eval_freq,
+            args.eval_episodes,
+            log_path=run_dir,
+            best_model_save_path=run_dir,
+            verbose=args.verbose,
+        )
+        if state is not None:
+            evaluation.continue_from(state["env_steps"])
+        callbacks.append(evaluation)
+    if args.save_freq > 0:
+        callbacks.append(EnvStepCheckpointCallback(args.save_freq, run_dir, verbose=args.verbose))
+    return model, callbacks
 
 
 # --- evaluation ---------------------------------------------------------------------------------------
@@ -485,8 +665,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--algo",
         default=None,
-        choices=sorted(ALGOS),
-        help="algorithm of a zip outside a run folder (default: from the run's config.yml)",
+        help=f"algorithm of a zip outside a run folder: {', '.join(sorted(ALGOS))} (default: the run's)",
     )
     parser.add_argument("--env", default=None, help="env id (default: the run's, else the maze task)")
     parser.add_argument(
@@ -559,7 +738,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     spec = get_algo(args.algo or config["algo"])
     env_id = args.env or config.get("env", DEFAULT_ENV)
     check_env_id(env_id)
-    model = spec.algo_class.load(model_path, device=str(resolve_device(args.device)))
+    model = load_model(spec, model_path, device=str(resolve_device(args.device)))
     env = gym.make(env_id)
     if spec.takes_skills:
         env = SkillEnv(env, model.skills)  # type: ignore[attr-defined]

@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sb3_skills.common.errors import UserError
 from sb3_skills.skills.checkpoint import check_compatible
 from sb3_skills.skills.model import SkillModel
 from sb3_skills.skills.networks import NumpyDecoder
@@ -70,6 +71,13 @@ class SkillEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, skills=skills)
         gym.Wrapper.__init__(self, env)
         check_compatible(skills, env.observation_space, env.action_space)
+        limit = env.spec.max_episode_steps if env.spec is not None else None
+        if limit is not None and skills.config.horizon > limit:
+            name = skills.checkpoint_path or "the skill model"
+            raise UserError(
+                f"The skills of {name} run H = {skills.config.horizon} steps, longer than an episode of "
+                f"{env.spec.id} ({limit} steps)."
+            )
         self.skills_config = skills.config
         self.horizon = skills.config.horizon
         self._decoder = SkillDecoderFastPath(skills.decoder_numpy(), skills.config.obs_dim)

@@ -33,7 +33,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_skills.common.env_steps import EnvStepCountingMixin
-from sb3_skills.common.errors import UserError
+from sb3_skills.common.errors import UserError, check_finite
 from sb3_skills.skills.checkpoint import load_skills
 from sb3_skills.skills.distributions import kl_squashed
 from sb3_skills.skills.model import SkillModel
@@ -294,6 +294,8 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
         return loss, ((mask * kl).sum() / mask.sum()).detach()
 
     def train(self, gradient_steps: int, batch_size: int) -> None:
+        """``gradient_steps`` updates; a non-finite loss term raises
+        :class:`~sb3_skills.common.errors.NonFiniteError` before its optimiser steps."""
         self.policy.set_training_mode(True)
         wm = self.policy.world_model
         self._update_learning_rate([self.policy.model_optimizer, self.policy.actor_optimizer])
@@ -302,6 +304,7 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
             batch = self.replay_buffer.sample_sequences(batch_size, self.sequence_length)
 
             model_loss, latents, terms = self.model_loss(batch)
+            check_finite(self.num_timesteps, **terms, model_loss=model_loss)
             self.policy.model_optimizer.zero_grad()
             model_loss.backward()
             model_grad = th.nn.utils.clip_grad_norm_(wm.model_parameters(), self.max_grad_norm)
@@ -309,6 +312,7 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
 
             wm.qs.requires_grad_(False)  # the actor loss trains pi only
             actor_loss, kl = self.actor_loss(latents, batch.mask)
+            check_finite(self.num_timesteps, kl=kl, actor_loss=actor_loss)
             self.policy.actor_optimizer.zero_grad()
             actor_loss.backward()
             actor_grad = th.nn.utils.clip_grad_norm_(wm.actor.parameters(), self.max_grad_norm)
@@ -316,6 +320,7 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
             wm.qs.requires_grad_(True)
 
             kl_coef_loss = -(self.log_kl_coef * (kl - self.target_kl)).mean()
+            check_finite(self.num_timesteps, kl_coef_loss=kl_coef_loss)
             self.kl_coef_optimizer.zero_grad()
             kl_coef_loss.backward()
             self.kl_coef_optimizer.step()

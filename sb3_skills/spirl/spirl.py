@@ -31,7 +31,7 @@ from torch.nn import functional as F
 from typing_extensions import Self
 
 from sb3_skills.common.env_steps import EnvStepCountingMixin
-from sb3_skills.common.errors import UserError
+from sb3_skills.common.errors import UserError, check_finite
 from sb3_skills.skills.model import SkillModel
 from sb3_skills.spirl.policies import MlpPolicy, SPiRLActor, SPiRLPolicy
 
@@ -171,6 +171,8 @@ class SPiRL(EnvStepCountingMixin, OffPolicyAlgorithm):
         return super()._sample_action(0, action_noise, n_envs)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        """SB3's update loop; a non-finite loss term raises :class:`~sb3_skills.common.errors.NonFiniteError`
+        before its optimiser steps."""
         self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer]
         if self.kl_coef_optimizer is not None:
@@ -186,12 +188,14 @@ class SPiRL(EnvStepCountingMixin, OffPolicyAlgorithm):
             z_pi = pi.rsample()
             kl = self.policy.kl_to_prior(pi, data.observations)  # KL(pi(.|s) || p(.|s)), (batch, 1)
             kls.append(kl.mean().item())
+            check_finite(self.num_timesteps, kl=kls[-1])
 
             # alpha: loss log(alpha) (delta - KL); alpha itself is used detached by the other losses
             if self.kl_coef_optimizer is not None and self.log_kl_coef is not None:
                 kl_coef = th.exp(self.log_kl_coef.detach())
                 kl_coef_loss = (self.log_kl_coef * (self.target_kl - kl.detach())).mean()
                 kl_coef_losses.append(kl_coef_loss.item())
+                check_finite(self.num_timesteps, kl_coef_loss=kl_coef_losses[-1])
                 self.kl_coef_optimizer.zero_grad()
                 kl_coef_loss.backward()
                 self.kl_coef_optimizer.step()
@@ -212,6 +216,7 @@ class SPiRL(EnvStepCountingMixin, OffPolicyAlgorithm):
             critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
             assert isinstance(critic_loss, th.Tensor)
             critic_losses.append(critic_loss.item())
+            check_finite(self.num_timesteps, critic_loss=critic_losses[-1])
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()
@@ -220,6 +225,7 @@ class SPiRL(EnvStepCountingMixin, OffPolicyAlgorithm):
             min_q_pi = th.cat(self.critic(data.observations, z_pi), dim=1).min(dim=1, keepdim=True)[0]
             actor_loss = (kl_coef * kl - min_q_pi).mean()
             actor_losses.append(actor_loss.item())
+            check_finite(self.num_timesteps, actor_loss=actor_losses[-1])
             self.actor.optimizer.zero_grad()
             actor_loss.backward()
             self.actor.optimizer.step()

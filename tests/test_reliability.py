@@ -1,0 +1,295 @@
+"""Reliability: one-sentence errors of the tools, resuming killed runs, non-finite values, same seed same run."""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+import torch as th
+import yaml
+from stable_baselines3.common.save_util import load_from_pkl
+
+import sb3_skills  # noqa: F401
+from sb3_skills.common.errors import UserError
+from sb3_skills.common.experiment import train, train_parser
+from sb3_skills.common.registry import ALGOS
+from sb3_skills.data import collect_dataset
+from sb3_skills.envs.maze import PointMazeTaskEnv
+from sb3_skills.skills.checkpoint import save_skills
+from sb3_skills.skimo.buffers import SequenceReplayBuffer
+from sb3_skills.skimo.policies import SkillWorldModel
+from sb3_skills.spirl.policies import SPiRLPolicy
+from tests.test_data import _write_dataset
+from tests.test_skill_env import tiny_skills
+from tests.test_train import MAZE, TINY_HYPERPARAMS
+
+REPO = Path(__file__).resolve().parents[1]
+RUN = "sb3_skills-PointMaze40-v0"
+
+# --- bad inputs to the command-line tools ----------------------------------------------------------------
+
+# (id, script, arguments, what the one line on stderr must say). {fix} is a folder of prepared inputs
+# shared by all rows, {work} the row's own empty working directory (the subprocess's cwd).
+TRAIN = ["--algo", "spirl", "-conf", "{fix}/tiny.yml", "--seed", "0", "--verbose", "0", "-f", "{work}/logs"]
+BAD_INPUTS = [
+    ("missing skills", "train", [*TRAIN, "--skills", "{fix}/none.safetensors"], "does not exist"),
+    ("truncated skills", "train", [*TRAIN, "--skills", "{fix}/cut.safetensors"], "truncated or corrupt"),
+    ("skills of other state size", "train", [*TRAIN, "--skills", "{fix}/six_d.safetensors"], "expects 6-d obs"),
+    ("skills longer than an episode", "train", [*TRAIN, "--skills", "{fix}/long.safetensors"], "longer than an"),
+    (
+        "spirl skills for skimo",
+        "train",
+        [*TRAIN, "--algo", "skimo", "--skills", "{fix}/spirl.safetensors"],
+        "needs a skimo skill checkpoint",
+    ),
+    ("unknown algorithm", "train", [*TRAIN, "--algo", "nope"], "Unknown algorithm 'nope'; choose one of"),
+    ("unknown algorithm to evaluate", "evaluate", ["{fix}/agent.zip", "--algo", "nope"], "Unknown algorithm"),
+    ("unknown env", "train", [*TRAIN, "--env", "Nope-v9"], "Unknown env id 'Nope-v9'"),
+    ("unknown hyperparameter", "train", [*TRAIN, "-params", "batch_sise:64"], "Unknown hyperparameter 'batch_sise'"),
+    ("bad value in a zoo config", "train", [*TRAIN, "-conf", "{fix}/bad_value.yml"], "buffer_size = 'big'"),
+    ("zero env steps", "train", [*TRAIN, "-n", "0"], "must be a positive number of env steps, got 0"),
+    ("cuda without a gpu", "train", [*TRAIN, "--device", "cuda"], "no CUDA GPU"),
+    ("resume a folder that is no run", "train", ["--resume", "{fix}"], "is not a run folder"),
+    ("log folder under a file", "train", [*TRAIN, "-f", "{fix}/a_file/logs"], "cannot be written"),
+    ("evaluate a corrupt zip", "evaluate", ["{fix}/agent.zip", "--algo", "spirl"], "is not a readable spirl model"),
+    ("evaluate truncated skills", "evaluate_skills", ["--skills", "{fix}/cut.safetensors"], "truncated or corrupt"),
+    ("missing dataset", "pretrain", ["--dataset", "test/none-v0"], "No local Minari dataset 'test/none-v0'"),
+    ("dataset of 6-d observations", "pretrain", ["--dataset", "test/six-v0"], r"observations of shape \(6,\)"),
+    ("truncated dataset", "pretrain", ["--dataset", "test/cut-v0"], "corrupt or truncated"),
+    ("collect no episodes", "collect_data", ["--episodes", "0", "--dataset-id", "test/x-v0"], "--episodes must be"),
+]
+
+
+def _listing(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+@pytest.fixture(scope="module")
+def bad_input_outcomes(tmp_path_factory):
+    """Runs every row of BAD_INPUTS as a subprocess, four at a time (most of a row's time is imports)."""
+    fix = tmp_path_factory.mktemp("inputs")
+    save_skills(tiny_skills(), fix / "spirl.safetensors")
+    save_skills(tiny_skills(obs_dim=6), fix / "six_d.safetensors")
+    save_skills(tiny_skills(horizon=2500), fix / "long.safetensors")
+    whole = (fix / "spirl.safetensors").read_bytes()
+    (fix / "cut.safetensors").write_bytes(whole[: len(whole) // 2])
+    (fix / "agent.zip").write_bytes(b"PK\x03\x04 a cut-off zip")
+    (fix / "a_file").write_text("a regular file")
+    (fix / "tiny.yml").write_text(yaml.safe_dump({MAZE: {**TINY_HYPERPARAMS, "n_timesteps": 100}}))
+    (fix / "bad_value.yml").write_text(yaml.safe_dump({MAZE: {**TINY_HYPERPARAMS, "buffer_size": "big"}}))
+    datasets = fix / "datasets"
+    # No PYTHONWARNINGS=ignore: no row prints a library warning, and the test would see it if one did.
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(datasets)}
+    with pytest.MonkeyPatch.context() as patch, warnings.catch_warnings():
+        patch.setenv("MINARI_DATASETS_PATH", str(datasets))
+        warnings.simplefilter("ignore", UserWarning)  # Minari: no author, e-mail or code permalink
+        collect_dataset("test/cut-v0", n_episodes=2, seed=0, progress=False)
+        _write_dataset("test/six-v0", np.zeros((61, 6), dtype=np.float32), gym.spaces.Box(-10, 10, (6,)))
+    data_file = next((datasets / "test" / "cut-v0" / "data").iterdir())
+    with open(data_file, "r+b") as f:
+        f.truncate(data_file.stat().st_size // 2)
+    before = _listing(fix)
+
+    def run_row(row):
+        name, script, argv, _ = row
+        work = tmp_path_factory.mktemp("work")
+        argv = [a.format(fix=fix, work=work) for a in argv]
+        done = subprocess.run(
+            [sys.executable, str(REPO / "scripts" / f"{script}.py"), *argv],
+            cwd=work,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=False,
+        )
+        return name, (done, _listing(work))
+
+    rows = [row for row in BAD_INPUTS if not (row[0] == "cuda without a gpu" and th.cuda.is_available())]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        outcomes = dict(pool.map(run_row, rows))
+    return outcomes, before, _listing(fix)
+
+
+@pytest.mark.parametrize(("name", "script", "argv", "message"), BAD_INPUTS, ids=[r[0] for r in BAD_INPUTS])
+def test_bad_input_is_one_sentence_and_leaves_nothing(bad_input_outcomes, name, script, argv, message):
+    if name == "cuda without a gpu" and th.cuda.is_available():
+        pytest.skip("a GPU is present")
+    outcomes, inputs_before, inputs_after = bad_input_outcomes
+    done, left = outcomes[name]
+    lines = done.stderr.splitlines()
+    assert done.returncode == 2 and len(lines) == 1, done.stderr
+    assert lines[0].startswith("error: ") and "Traceback" not in done.stderr
+    assert re.search(message, lines[0]), lines[0]
+    assert lines[0].endswith("."), lines[0]  # a sentence, not a cut-off library message
+    assert done.stdout == ""
+    assert left == []  # nothing written in the working directory (no run folder, no dataset, no picture)
+    assert inputs_after == inputs_before
+
+
+# --- resuming a killed run --------------------------------------------------------------------------------
+
+TINY_SKIMO = {
+    "policy": "SkiMoPolicy",
+    "learning_starts": 100,
+    "train_every": 100,
+    "gradient_steps": 2,
+    "batch_size": 8,
+    "sequence_length": 3,
+    "planner_kwargs": {"n_samples": 16, "n_policy": 4, "n_elites": 4, "iterations": 2, "horizon": 3},
+}
+
+
+def _tiny_run_argv(tmp_path, algo, log_folder, n_timesteps, *extra):
+    """A tiny run of ``algo`` on the maze: its skills and config file are made once in ``tmp_path``."""
+    skills, conf = tmp_path / f"{algo}.safetensors", tmp_path / f"{algo}.yml"
+    if not skills.exists():
+        save_skills(tiny_skills(method=algo), skills)
+        conf.write_text(yaml.safe_dump({"default": TINY_SKIMO if algo == "skimo" else TINY_HYPERPARAMS}))
+    return [
+        "--algo", algo, "--skills", str(skills), "-conf", str(conf), "-f", str(log_folder), "--seed", "0",
+        "-n", str(n_timesteps), "--verbose", "0", "--eval-episodes", "1", *extra,
+    ]  # fmt: skip
+
+
+def _train(tmp_path, algo, log_folder, n_timesteps, *extra):
+    return train(train_parser().parse_args(_tiny_run_argv(tmp_path, algo, log_folder, n_timesteps, *extra)))
+
+
+# The maze with episodes of 150 env steps, so that some end before the kill and some after
+gym.register("tests/ShortMaze-v0", entry_point=PointMazeTaskEnv, max_episode_steps=150)
+SHORT = "tests-ShortMaze-v0"
+
+
+@pytest.mark.parametrize("algo", ["spirl", "skimo"])
+def test_a_killed_run_resumes_to_where_it_would_have_ended(tmp_path, algo):
+    n, flags = 800, ["--env", "tests/ShortMaze-v0", "--save-freq", "200", "--eval-freq", "400"]
+    argv = _tiny_run_argv(tmp_path, algo, tmp_path / "killed", n, *flags)
+    run_dir = tmp_path / "killed" / algo / f"{SHORT}_1"
+    launch = (  # scripts/train.py in a process that knows the short maze
+        "import runpy, sys, gymnasium as gym; import sb3_skills.envs.maze as maze; "
+        "gym.register('tests/ShortMaze-v0', entry_point=maze.PointMazeTaskEnv, max_episode_steps=150); "
+        f"sys.argv = ['train.py', *sys.argv[1:]]; runpy.run_path({str(REPO / 'scripts' / 'train.py')!r}, "
+        "run_name='__main__')"
+    )
+    process = subprocess.Popen([sys.executable, "-c", launch, *argv], cwd=tmp_path)
+    try:
+        while not (run_dir / "resume.yml").exists() and process.poll() is None:
+            time.sleep(0.01)
+        process.send_signal(signal.SIGKILL)
+    finally:
+        process.wait(timeout=60)
+    assert process.returncode == -signal.SIGKILL and not (run_dir / f"{SHORT}.zip").exists()
+    killed_at = yaml.safe_load((run_dir / "resume.yml").read_text())["env_steps"]
+    assert killed_at in (200, 400, 600)
+    config = (run_dir / "config.yml").read_text()
+
+    assert train(train_parser().parse_args(["--resume", str(run_dir), "--verbose", "0"])) == run_dir
+    reference = _train(tmp_path, algo, tmp_path / "whole", n, *flags)
+    updates, buffers = [], []
+    for folder in (run_dir, reference):
+        assert (folder / "config.yml").read_text() == config
+        model = ALGOS[algo].algo_class.load(folder / f"{SHORT}.zip", device="cpu")
+        assert model.num_timesteps == n
+        updates.append(model._n_updates)
+        buffers.append(load_from_pkl(folder / f"rl_model_replay_buffer_{n}_steps.pkl"))
+        assert buffers[-1].size() == n // 10  # skills of H = 10 env steps (150 is a multiple of 10)
+        assert list(np.load(folder / "evaluations.npz")["timesteps"]) == [400, 800]
+        assert sorted(p.name for p in folder.glob("*.pkl")) == [f"rl_model_replay_buffer_{n}_steps.pkl"]
+        assert not list(folder.glob(".*.tmp"))
+    assert updates[0] == updates[1] > 0
+    # the Monitor CSV keeps the episodes that ended by the checkpoint, loses the interrupted one, continues
+    episodes = pd.read_csv(run_dir / "0.monitor.csv", skiprows=1)
+    assert list(episodes["l"]) == [150] * (killed_at // 150 + (n - killed_at) // 150)
+    assert len((run_dir / "command.txt").read_text().splitlines()) == 2  # the first command and the resume
+    assert (run_dir / f"progress_from_{killed_at}.csv").is_file()
+    # the episode cut by the kill ends in the buffer, so no sequence joins it to the next one
+    cut = killed_at // 10 - 1
+    assert buffers[0].dones[cut, 0] == buffers[0].timeouts[cut, 0] == 1 and buffers[1].dones[cut, 0] == 0
+    if algo == "skimo":  # SkiMo's sequence buffer round-trips through SB3's pickle
+        assert isinstance(buffers[0], SequenceReplayBuffer)
+        assert buffers[0].sample_sequences(4, 3).mask.shape == (4, 3)
+
+
+def test_resume_refuses_other_flags_and_finished_runs(tmp_path):
+    run_dir = _train(tmp_path, "spirl", tmp_path / "logs", 200, "--save-freq", "100", "--eval-freq", "-1")
+    with pytest.raises(UserError, match=r"--resume continues a run with its own flags, so drop --n-timesteps, --seed\."):
+        train(train_parser().parse_args(["--resume", str(run_dir), "-n", "500", "--seed", "3"]))
+    with pytest.raises(UserError, match=f"has finished \\(it has {RUN}.zip\\)"):
+        train(train_parser().parse_args(["--resume", str(run_dir)]))
+
+
+# --- non-finite values --------------------------------------------------------------------------------------
+
+
+class NaNAfter250Steps(PointMazeTaskEnv):
+    """The maze, whose observations turn NaN after 250 env steps of an episode (a broken simulator)."""
+
+    def reset(self, **kwargs):
+        self.steps = 0
+        return super().reset(**kwargs)
+
+    def step(self, action):
+        self.steps += 1
+        obs, *rest = super().step(action)
+        return (np.full_like(obs, np.nan) if self.steps > 250 else obs), *rest
+
+
+gym.register("tests/NaNAfter250Steps-v0", entry_point=NaNAfter250Steps, max_episode_steps=2000)
+
+
+@pytest.mark.parametrize(
+    ("algo", "env", "patch", "message"),
+    [
+        ("spirl", "tests/NaNAfter250Steps-v0", None, "an observation became nan at env step 260"),
+        ("spirl", MAZE, (SPiRLPolicy, "kl_to_prior"), "kl became nan at env step 210"),
+        ("skimo", MAZE, (SkillWorldModel, "reward"), "reward_loss became nan at env step 300"),
+    ],
+)
+def test_non_finite_values_stop_training_and_keep_the_last_checkpoint(tmp_path, monkeypatch, algo, env, patch, message):
+    argv = ["--env", env, "--save-freq", "200", "--eval-freq", "-1"]
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT where it is stepped with NaN actions
+    if patch is not None:  # the loss term turns NaN in the updates after the checkpoint at 200 env steps
+        algo_class, honest_train = ALGOS[algo].algo_class, ALGOS[algo].algo_class.train
+
+        def train_then_nan(self, *args, **kwargs):
+            if self.num_timesteps > 200:
+                monkeypatch.setattr(*patch, lambda *a, **k: th.full((1,), float("nan")))
+            return honest_train(self, *args, **kwargs)
+
+        monkeypatch.setattr(algo_class, "train", train_then_nan)
+    with pytest.raises(UserError, match=message) as err:
+        _train(tmp_path, algo, tmp_path / "logs", 400, *argv)
+    name = env.replace("/", "-")
+    run_dir = tmp_path / "logs" / algo / f"{name}_1"
+    assert str(err.value).endswith(f"{run_dir} keeps its last good checkpoint, of 200 env steps, for --resume.")
+    assert yaml.safe_load((run_dir / "resume.yml").read_text())["env_steps"] == 200
+    assert (run_dir / "rl_model_200_steps.zip").is_file() and not (run_dir / f"{name}.zip").exists()
+
+
+# --- determinism --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ["spirl", "skimo"])
+def test_same_seed_on_cpu_gives_the_same_run(tmp_path, algo):
+    runs = [_train(tmp_path, algo, tmp_path / "logs", 300, "--eval-freq", "200", "--device", "cpu") for _ in "ab"]
+    evaluations = [dict(np.load(run / "evaluations.npz")) for run in runs]
+    assert list(evaluations[0]["timesteps"]) == [200, 300]
+    for key, value in evaluations[0].items():
+        np.testing.assert_array_equal(value, evaluations[1][key], err_msg=key)
+    # the logs (but for wall-clock columns), and the weights, which every update of the run has changed
+    clock = ["time/fps", "time/time_elapsed"]
+    progress = [pd.read_csv(run / "progress.csv").drop(columns=clock, errors="ignore") for run in runs]
+    pd.testing.assert_frame_equal(progress[0], progress[1])
+    models = [ALGOS[algo].algo_class.load(run / f"{RUN}.zip", device="cpu").policy for run in runs]
+    for name, tensor in models[0].state_dict().items():
+        assert th.equal(tensor, models[1].state_dict()[name]), name
