@@ -17,9 +17,10 @@ import matplotlib.pyplot as plt
 
 import sb3_skills  # noqa: F401
 from sb3_skills.common.cli import run_main
+from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.data import DEFAULT_DATASET_ID, load_dataset_sampler
 from sb3_skills.envs.picture import draw_maze
-from sb3_skills.skills.checkpoint import atomic_write_bytes, load_skills
+from sb3_skills.skills.checkpoint import load_skills
 from sb3_skills.skills.evaluation import evaluate_skills
 
 

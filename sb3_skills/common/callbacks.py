@@ -20,7 +20,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_skills.common.errors import check_finite
-from sb3_skills.skills.checkpoint import atomic_write_bytes
+from sb3_skills.common.files import atomic_write_bytes
 
 
 def save_model_atomic(model: BaseAlgorithm, path: str | Path) -> None:

@@ -49,10 +49,11 @@ from sb3_skills.common.callbacks import (
 )
 from sb3_skills.common.env_steps import EnvStepProgressBar
 from sb3_skills.common.errors import NonFiniteError, UserError
+from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.common.registry import ALGOS, AlgoSpec, get_algo
 from sb3_skills.envs.picture import draw_maze
 from sb3_skills.envs.skill_env import SkillEnv
-from sb3_skills.skills.checkpoint import atomic_write_bytes, load_skills, resolve_device
+from sb3_skills.skills.checkpoint import load_skills, resolve_device
 from sb3_skills.skills.model import SkillModel
 
 DEFAULT_ENV = "sb3_skills/PointMaze40-v0"

@@ -6,10 +6,7 @@ a wrong, corrupt or incompatible file is reported as one sentence (:class:`UserE
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +16,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save as safetensors_bytes
 
 from sb3_skills.common.errors import UserError
+from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.skills.model import METHODS, SkillConfig, SkillModel
 
 KIND = "sb3_skills.skills"
@@ -46,27 +44,6 @@ def resolve_device(device: str | th.device) -> th.device:
             f"Device {device!r} was asked for, but torch sees no CUDA GPU on this machine; use cpu."
         )
     return resolved
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Writes ``data`` to ``path`` so that readers see the old file or the whole new one, never a part.
-
-    The bytes go to a temporary file in the same directory, are flushed to disk, and replace ``path``.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def save_skills(model: SkillModel, path: str | Path, extra_metadata: dict[str, Any] | None = None) -> None:

@@ -13,8 +13,9 @@ from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output
 from tqdm.auto import tqdm
 
 from sb3_skills.common.errors import UserError
+from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.data.windows import Windows, WindowSampler
-from sb3_skills.skills.checkpoint import atomic_write_bytes, save_skills
+from sb3_skills.skills.checkpoint import save_skills
 from sb3_skills.skills.model import SkillModel
 
 
