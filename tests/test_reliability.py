@@ -293,3 +293,20 @@ def test_same_seed_on_cpu_gives_the_same_run(tmp_path, algo):
     models = [ALGOS[algo].algo_class.load(run / f"{RUN}.zip", device="cpu").policy for run in runs]
     for name, tensor in models[0].state_dict().items():
         assert th.equal(tensor, models[1].state_dict()[name]), name
+
+
+def test_a_non_finite_logged_loss_of_any_algorithm_stops_training():
+    """SB3's own SAC (sac, skill_sac) has no loss checks of ours: the callback checks what it logged."""
+    from stable_baselines3 import SAC
+
+    from sb3_skills.common.callbacks import FiniteCheckCallback
+    from sb3_skills.common.errors import NonFiniteError
+
+    model = SAC("MlpPolicy", gym.make("sb3_skills/PointMaze40-v0"), policy_kwargs={"net_arch": [8]})
+    callback = FiniteCheckCallback()
+    model.learn(20, callback=callback)  # sets up the logger and the callback
+    model.logger.record("train/critic_loss", 1.0)
+    callback.on_rollout_start()
+    model.logger.record("train/critic_loss", float("nan"))
+    with pytest.raises(NonFiniteError, match="train/critic_loss"):
+        callback.on_rollout_start()

@@ -35,7 +35,13 @@ RESUME_FILE = "resume.yml"
 
 class FiniteCheckCallback(BaseCallback):
     """Stops training with :class:`~sb3_skills.common.errors.NonFiniteError` at the first NaN or infinite
-    observation or reward of the training env, before it reaches the replay buffer."""
+    observation or reward of the training env, before it reaches the replay buffer, and at the first
+    non-finite ``train/`` value that the last update logged (so SB3's own SAC losses are checked too; SPiRL
+    and SkiMo also check every loss term before its optimiser step)."""
+
+    def _on_rollout_start(self) -> None:
+        logged = self.model.logger.name_to_value
+        check_finite(self.num_timesteps, **{key: value for key, value in logged.items() if key.startswith("train/")})
 
     def _on_step(self) -> bool:
         new_obs = self.locals["new_obs"]
