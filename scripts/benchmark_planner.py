@@ -118,7 +118,7 @@ def main() -> None:
             "train_run": f"{args.train_steps} env steps at full horizon after {args.warmup_steps} of warm-up",
             "torch_threads": args.threads,
             "load_average_1min_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
-            "skills": skills.checkpoint_path,
+            "skills": args.skills or "shipped skimo",
             "world_model_parameters": sum(p.numel() for p in policy.world_model.parameters()),
         },
     }
