@@ -25,7 +25,7 @@ import sb3_skills  # noqa: F401  (first: it silences Gymnasium-Robotics' import 
 from sb3_skills.common.cli import run_main
 from sb3_skills.common.machine import machine_description
 from sb3_skills.data.controller import WaypointController, free_cells
-from sb3_skills.data.dataset import _datasets_root, collect_dataset, make_collection_env
+from sb3_skills.data.dataset import collect_dataset, datasets_root, make_collection_env
 from sb3_skills.envs.skill_env import SkillEnv
 from sb3_skills.skills.model import SkillConfig, SkillModel
 
@@ -87,7 +87,7 @@ def main() -> None:
             rates[name].append(steps_per_second(env, env_actions))
     ours_rate, theirs_rate, skill_rate = (float(np.median(rates[k])) for k in ("ours", "theirs", "skill_env"))
 
-    with tempfile.TemporaryDirectory() as root, _datasets_root(Path(root)):
+    with tempfile.TemporaryDirectory() as root, datasets_root(Path(root)):
         start = time.perf_counter()
         dataset = collect_dataset("bench/collect-v0", n_episodes=args.collect_episodes, progress=False)
         collect_rate = dataset.total_steps / (time.perf_counter() - start)

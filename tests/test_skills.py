@@ -353,8 +353,6 @@ def test_checkpoint_round_trip(method: str, sampler: WindowSampler, tmp_path) ->
     with th.no_grad():
         assert th.equal(model.decode(states, z), loaded.decode(states, z))
         assert th.equal(model.prior(states).base_mean, loaded.prior(states).base_mean)
-    numpy_actions = loaded.decoder_numpy()(states.numpy(), z.numpy())
-    np.testing.assert_allclose(numpy_actions, loaded.decode(states, z).detach().numpy(), atol=1e-5)
     assert not list(tmp_path.glob("*.tmp"))  # the atomic write cleaned up
 
 

@@ -97,7 +97,7 @@ def generate_episodes(
 
 
 @contextlib.contextmanager
-def _datasets_root(path: Path) -> Iterator[None]:
+def datasets_root(path: Path) -> Iterator[None]:
     """Points Minari's dataset root at ``path`` for the duration of the block."""
     previous = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(path)
@@ -144,7 +144,7 @@ def collect_dataset(
     root = get_dataset_path()
     staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=root))
     try:
-        with _datasets_root(staging), warnings.catch_warnings():
+        with datasets_root(staging), warnings.catch_warnings():
             # Minari warns about unset author / e-mail / permalink metadata of a local dataset.
             warnings.filterwarnings("ignore", category=UserWarning, module="minari")
             minari.create_dataset_from_buffers(

@@ -46,11 +46,10 @@ class Normalizer(nn.Module):
 
 @dataclass(frozen=True)
 class NumpyDecoder:
-    """The frozen closed-loop skill decoder pi_L(a | s, z) as float32 numpy arrays, for one call per env step.
+    """The frozen closed-loop skill decoder pi_L(a | s, z) as float32 numpy arrays: the ELU MLP of
+    :class:`~sb3_skills.skills.model.SkillModel` (followed by tanh) and the model's input normaliser.
 
-    A forward at batch 1 of the default 4 x 128 decoder takes about 18 us here against 62 us for the torch
-    one under ``inference_mode`` (no dispatcher, no autograd bookkeeping). It is the ELU MLP
-    of :class:`~sb3_skills.skills.model.SkillModel` followed by tanh, with the model's input normaliser.
+    :class:`~sb3_skills.envs.skill_env.SkillDecoderFastPath` runs it once per low-level env step.
 
     :param layers: ``(W, b)`` per linear layer, ``W`` of shape (in, out), so a layer is ``x @ W + b``
     :param mean: state normaliser mean, shape (obs_dim,)
@@ -60,12 +59,3 @@ class NumpyDecoder:
     layers: list[tuple[np.ndarray, np.ndarray]]
     mean: np.ndarray
     std: np.ndarray
-
-    def __call__(self, state: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Actions in [-1, 1] for states (..., obs_dim) and skills (..., latent_dim)."""
-        x = np.concatenate([(state - self.mean) / self.std, z], axis=-1, dtype=np.float32)
-        for i, (weight, bias) in enumerate(self.layers):
-            x = x @ weight + bias
-            if i < len(self.layers) - 1:
-                x = np.maximum(x, 0.0) + np.expm1(np.minimum(x, 0.0))  # ELU with alpha 1
-        return np.tanh(x)
