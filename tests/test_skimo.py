@@ -45,6 +45,7 @@ def test_world_model_starts_from_the_skill_checkpoint():
         (wm.target_encoder, skills.encoder),
         (wm.dynamics, skills.dynamics),
         (wm.prior_net, skills.prior_net),
+        (wm.prior_encoder, skills.encoder),
         (wm.actor, skills.prior_net),
         (wm.normalizer, skills.normalizer),
     ]:
@@ -180,8 +181,24 @@ def test_each_loss_term_reads_its_own_rollout_latent():
     th.testing.assert_close(online_q[0], expected)  # Q_q(h_i, z_i)
     th.testing.assert_close(latents, expected)
     calls["pi"].clear()
-    algo.actor_loss(latents, batch.mask)
+    algo.actor_loss(latents, batch.observations, batch.mask)
     th.testing.assert_close(calls["pi"][0][0], expected)  # pi(.|h_i) in the actor loss
+
+
+def test_fine_tuning_the_encoder_leaves_the_prior_alone():
+    """The prior reads the frozen pretrained encoder E_0: updates move E (and pi) but not p(z | E_0(s))."""
+    algo, skills, _ = maze_skimo(learning_starts=10_000)
+    algo.learn(200)
+    wm = algo.policy.world_model
+    obs = algo.replay_buffer.sample_sequences(16, 1).observations[:, 0]
+    with th.no_grad():
+        encoded, prior = wm.encode(obs), wm.prior(obs).base_mean
+        pretrained = skills.prior(obs).base_mean  # SkillModel.prior: p(z | E(s)) with the pretrained E
+    algo.train(gradient_steps=20, batch_size=8)
+    with th.no_grad():
+        assert not th.allclose(wm.encode(obs), encoded)
+        th.testing.assert_close(wm.prior(obs).base_mean, prior)
+    th.testing.assert_close(prior, pretrained)
 
 
 def test_kl_coefficient_moves_toward_the_target():
@@ -194,8 +211,8 @@ def test_kl_coefficient_moves_toward_the_target():
     wm = algo.policy.world_model
     with th.no_grad():
         wm.actor[-1].bias[:10] += 3.0  # pi's mean far from the prior's: KL > 3
-    h = wm.encode(algo.replay_buffer.sample_sequences(8, 1).observations[:, 0])
-    assert kl_squashed(wm.pi(h), wm.prior(h)).mean() > algo.target_kl
+    obs = algo.replay_buffer.sample_sequences(8, 1).observations[:, 0]
+    assert kl_squashed(wm.pi(wm.encode(obs)), wm.prior(obs)).mean() > algo.target_kl
     start = algo.log_kl_coef.item()
     algo.train(gradient_steps=5, batch_size=8)
     assert algo.log_kl_coef.item() > start
@@ -222,7 +239,7 @@ def test_flat_tdmpc_baseline_plans_raw_actions_from_scratch():
     wm = algo.policy.world_model
     assert algo.skill_horizon == 1 and wm.prior_net is None and algo.skills is None
     np.testing.assert_allclose(wm.normalizer.mean.numpy(), [20.5, 20.5, 0, 0])
-    prior = wm.prior(th.zeros(3, 128))
+    prior = wm.prior(th.zeros(3, 4))
     assert th.equal(prior.base_mean, th.zeros(3, 2)) and th.equal(prior.base_log_std, th.zeros(3, 2))
     algo.learn(150)
     assert algo._n_updates == 4

@@ -34,24 +34,31 @@ class SkillDecoderFastPath:
         self._layers = [np.ascontiguousarray(np.vstack([w, b[None]]), dtype=np.float32) for w, b in rest]
         self._hidden = [np.ones(w.shape[0], dtype=np.float32) for w in self._layers]
         self._hidden_values = [h[:-1] for h in self._hidden]  # views without the constant 1
-        self._negative = [np.empty(w.shape[0], dtype=np.float32) for w in self._layers]
         self._output = np.empty(self._layers[-1].shape[1], dtype=np.float32)
+        # Per layer: its input buffer, scratch for the negative part, zeros (an array, not the scalar 0.0:
+        # numpy converts a scalar operand on every call), its weights and where its output goes.
+        outputs = [*self._hidden_values[1:], self._output]
+        self._steps = [
+            (x, np.empty_like(x), np.zeros_like(x), w, out) for x, w, out in zip(self._hidden, self._layers, outputs)
+        ]
 
     def set_skill(self, z: np.ndarray) -> None:
         z.astype(np.float32).dot(self._skill_w, out=self._skill_part)
         self._skill_part += self._first_b
 
     def __call__(self, state: np.ndarray) -> np.ndarray:
+        if state.dtype != np.float32:
+            state = state.astype(np.float32)
         values = self._hidden_values[0]
-        np.asarray(state, dtype=np.float32).dot(self._state_w, out=values)
+        state.dot(self._state_w, out=values)
         values += self._skill_part
-        last = len(self._layers) - 1
-        for i, (x, weight, negative) in enumerate(zip(self._hidden, self._layers, self._negative)):
+        minimum, expm1, maximum = np.minimum, np.expm1, np.maximum
+        for x, negative, zeros, weight, out in self._steps:
             # ELU(x) = max(x, expm1(min(x, 0))), since expm1(x) > x for x < 0: three ufuncs, in place
-            np.minimum(x, 0.0, out=negative)
-            np.expm1(negative, out=negative)
-            np.maximum(x, negative, out=x)
-            x.dot(weight, out=self._output if i == last else self._hidden_values[i + 1])
+            minimum(x, zeros, out=negative)
+            expm1(negative, out=negative)
+            maximum(x, negative, out=x)
+            x.dot(weight, out=out)
         return np.tanh(self._output)
 
 
@@ -108,12 +115,14 @@ class SkillEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         terminated = truncated = False
         reached = []
         info: dict[str, Any] = {}
+        step, decode, keep = self.env.step, self._decoder, reached.append
         for _ in range(self.horizon):
-            obs, reward, terminated, truncated, info = self.env.step(self._decoder(obs))
-            total_reward += float(reward)
-            reached.append(obs)
+            obs, reward, terminated, truncated, info = step(decode(obs))
+            total_reward += reward
+            keep(obs)
             if terminated or truncated:
                 break
+        total_reward = float(total_reward)
         self._obs = obs
         self._episode.extend(reached)
         info = dict(info, low_level_steps=len(reached), low_level_observations=np.asarray(reached))

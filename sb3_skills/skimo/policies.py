@@ -5,6 +5,11 @@ H rewards of skill z), twin Q_q(h, z) with target copies, an actor pi(z | h) and
 p(z | h). :meth:`SkillWorldModel.init_from_skills` takes E, D, the input normaliser and p from a SkiMo skill
 checkpoint and starts pi as a copy of p; without one (the flat TD-MPC baseline) everything starts from scratch,
 the normaliser comes from the observation bounds, and p is the squashed N(0, I).
+
+The prior reads the state through a frozen copy E_0 of the pretrained encoder, p(z | E_0(s)), not through the
+fine-tuned E: the prior was trained on E_0's latents, and fine-tuning moves E far enough (measured on the maze:
+||E(s) - E_0(s)||^2 reached 40 % of ||E_0(s)||^2 within 500 updates) that p(z | E(s)) drifted 18 nats from
+p(z | E_0(s)), and an actor held near that drifted prior lost every skill worth taking.
 """
 
 from __future__ import annotations
@@ -53,7 +58,8 @@ def bounds_normalizer(space: spaces.Box) -> tuple[np.ndarray, np.ndarray]:
 
 
 class SkillWorldModel(nn.Module):
-    """E, E_target, D, R, twin Q and Q_target, the actor pi and the frozen prior p, over latent states h.
+    """E, E_target, D, R, twin Q and Q_target, the actor pi over latent states h, and the frozen prior p with
+    its frozen encoder E_0 over raw states.
 
     Sizes default to SkiMo's maze model (MLPs of 4 x 128 ELU, h of 128 dims). The reward head has
     ``reward_layers`` hidden layers (default 2, SkiMo: 4): the planner calls R and D at every step of every
@@ -67,7 +73,8 @@ class SkillWorldModel(nn.Module):
     :param hidden_dim: units of every hidden layer
     :param n_layers: hidden layers of E, D, Q, pi and p
     :param reward_layers: hidden layers of R
-    :param learned_prior: True: p(z | h) is a network (loaded from a skill checkpoint); False: p is N(0, I) squashed
+    :param learned_prior: True: p(z | E_0(s)) is a network (loaded from a skill checkpoint); False: p is N(0, I)
+        squashed
     """
 
     def __init__(
@@ -92,26 +99,26 @@ class SkillWorldModel(nn.Module):
             nn.init.zeros_(head[-1].weight)
             nn.init.zeros_(head[-1].bias)
         self.actor = mlp(state_dim, 2 * latent_dim, hidden_dim, n_layers, FastELU)
-        self.prior_net = (
-            mlp(state_dim, 2 * latent_dim, hidden_dim, n_layers, FastELU).requires_grad_(False)
-            if learned_prior
-            else None
-        )
+        self.prior_net = self.prior_encoder = None
+        if learned_prior:
+            self.prior_net = mlp(state_dim, 2 * latent_dim, hidden_dim, n_layers, FastELU).requires_grad_(False)
+            self.prior_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
 
     def init_from_skills(self, skills: SkillModel) -> None:
-        """E, D and the normaliser from a SkiMo skill model (fine-tuned from here on), p frozen, pi <- p."""
+        """E, D and the normaliser from a SkiMo skill model (fine-tuned from here on), p and E_0 frozen, pi <- p."""
         if not skills.is_skimo:
             raise UserError(
                 f"SkiMo needs a skimo skill checkpoint (with E and D), got a {skills.config.method} one."
             )
-        if self.prior_net is None:
+        if self.prior_net is None or self.prior_encoder is None:
             raise UserError("This world model has no learned prior; build it with learned_prior=True.")
         self.normalizer.load_state_dict(skills.normalizer.state_dict())
         self.encoder.load_state_dict(skills.encoder.state_dict())
         self.target_encoder.load_state_dict(skills.encoder.state_dict())
         self.dynamics.load_state_dict(skills.dynamics.state_dict())
+        self.prior_encoder.load_state_dict(skills.encoder.state_dict())
         self.prior_net.load_state_dict(skills.prior_net.state_dict())
         self.actor.load_state_dict(skills.prior_net.state_dict())
 
@@ -146,12 +153,13 @@ class SkillWorldModel(nn.Module):
         """The actor pi(z | h)."""
         return self._squashed_gaussian(self.actor(h))
 
-    def prior(self, h: th.Tensor) -> SquashedDiagGaussian:
-        """The frozen skill prior p(z | h), or the squashed N(0, I) without a learned prior."""
-        if self.prior_net is None:
-            zeros = h.new_zeros(*h.shape[:-1], self.actor[-1].out_features // 2)
+    def prior(self, obs: th.Tensor) -> SquashedDiagGaussian:
+        """The frozen skill prior p(z | E_0(s)) of raw observations (module docstring), or the squashed N(0, I)
+        without a learned prior."""
+        if self.prior_net is None or self.prior_encoder is None:
+            zeros = obs.new_zeros(*obs.shape[:-1], self.actor[-1].out_features // 2)
             return SquashedDiagGaussian(zeros, zeros)
-        return self._squashed_gaussian(self.prior_net(h))
+        return self._squashed_gaussian(self.prior_net(self.prior_encoder(self.normalizer(obs))))
 
     def model_parameters(self) -> list[nn.Parameter]:
         """What the model loss trains: E, D, R and the twin Q."""

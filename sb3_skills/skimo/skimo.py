@@ -7,8 +7,9 @@ h_{i+1} = D(h_i, z_i):
 - model loss  sum_i rho^i [c_L ||D(h_i, z_i) - E_target(s_{i+1})||^2 + c_R (R(h_i, z_i) - r_i)^2
   + c_Q sum_q (Q_q(h_i, z_i) - y_i)^2],  y_i = r_i + gamma (1 - term_i) min_q Q_target_q(E_target(s_{i+1}), z'),
   z' ~ pi(.|E_target(s_{i+1}));
-- actor loss  sum_i rho^i [alpha KL(pi(.|h_i) || p(.|h_i)) - min_q Q_q(h_i, z~pi(.|h_i))] on the rollout
-  latents h_i (detached);
+- actor loss  sum_i rho^i [alpha KL(pi(.|h_i) || p(.|E_0(s_i))) - min_q Q_q(h_i, z~pi(.|h_i))] on the rollout
+  latents h_i (detached), with the prior on the frozen pretrained encoder E_0 of the real states s_i (see
+  :mod:`sb3_skills.skimo.policies` for why not on h_i);
 - alpha tuned towards the target divergence: min over log alpha of -log alpha (KL - target) (SAC's entropy
   tuning with KL for -log pi).
 
@@ -278,15 +279,18 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
         }
         return loss, h, terms
 
-    def actor_loss(self, latents: th.Tensor, mask: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """sum_i rho^i [alpha KL(pi(.|h_i) || p(.|h_i)) - min_q Q_q(h_i, z ~ pi(.|h_i))] on detached h_i (B, N, hdim).
+    def actor_loss(
+        self, latents: th.Tensor, observations: th.Tensor, mask: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """sum_i rho^i [alpha KL(pi(.|h_i) || p(.|E_0(s_i))) - min_q Q_q(h_i, z ~ pi(.|h_i))] on detached rollout
+        latents h_i (B, N, hdim) and the real states s_i (B, N, obs_dim).
 
         :return: the loss and the mean KL over the real steps (detached, for alpha's update)
         """
         wm = self.policy.world_model
         h = latents.detach()
         dist = wm.pi(h)
-        kl = kl_squashed(dist, wm.prior(h))  # (B, N)
+        kl = kl_squashed(dist, wm.prior(observations))  # (B, N)
         q = wm.Q(h, dist.rsample())
         weight = self.rho ** th.arange(mask.shape[1], device=mask.device) * mask
         alpha = self.log_kl_coef.exp().detach()
@@ -311,7 +315,7 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
             self.policy.model_optimizer.step()
 
             wm.qs.requires_grad_(False)  # the actor loss trains pi only
-            actor_loss, kl = self.actor_loss(latents, batch.mask)
+            actor_loss, kl = self.actor_loss(latents, batch.observations, batch.mask)
             check_finite(self.num_timesteps, kl=kl, actor_loss=actor_loss)
             self.policy.actor_optimizer.zero_grad()
             actor_loss.backward()
