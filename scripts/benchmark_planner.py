@@ -2,6 +2,8 @@
 
 - ``ms_per_decision``: one CEM decision at full settings (6 iterations, 512 + 25 candidates, horizon 10, with
   exploration and warm start), median over decisions; ``ms_per_decision_by_horizon`` the same per horizon;
+- ``gflop_per_decision``: that decision's floating-point work, counted by ``torch.utils.flop_counter``, and
+  ``achieved_gflop_per_s`` the rate the measured time implies (against the core's peak it bounds the fastest possible decision);
 - ``ms_per_update``: one gradient update (model, actor and KL coefficient) at batch 128 x N = 10 skills;
 - ``train_env_steps_per_s``: a whole SkiMo run (SkillEnv, planning at full horizon, updates at the default
   cadence of 10 every 500 env steps), timed after a short warm-up that fills the buffer;
@@ -25,6 +27,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch as th
+from torch.utils.flop_counter import FlopCounterMode
 
 import sb3_skills  # noqa: F401  (registers the env)
 from sb3_skills.common.cli import run_main
@@ -82,6 +85,11 @@ def main() -> None:
 
     decide()
     ms_per_decision = median_ms(decide, args.decisions)
+    # The arithmetic of one decision, counted by torch: what no implementation on this CPU can do without.
+    flop_counter = FlopCounterMode(display=False)
+    with flop_counter:
+        decide()
+    gflop_per_decision = flop_counter.get_total_flops() / 1e9
     by_horizon = {}
     for horizon in range(1, 11):
         policy.planner.config = PlannerConfig(horizon=horizon, horizon_start=horizon, schedule_steps=1)
@@ -109,6 +117,8 @@ def main() -> None:
         "ms_per_update": round(ms_per_update, 2),
         "train_env_steps_per_s": round(train_env_steps_per_s, 1),
         "machine": machine_description(),
+        "gflop_per_decision": round(gflop_per_decision, 2),
+        "achieved_gflop_per_s": round(gflop_per_decision / (ms_per_decision / 1e3), 1),
         "ms_per_decision_by_horizon": {str(h): round(ms, 2) for h, ms in by_horizon.items()},
         "estimated_minutes_per_1m_env_steps": round(estimated_minutes, 1),
         "warmup_env_steps_per_s": round(1 / warmup_s_per_step, 1),

@@ -181,8 +181,15 @@ def test_each_loss_term_reads_its_own_rollout_latent():
     th.testing.assert_close(online_q[0], expected)  # Q_q(h_i, z_i)
     th.testing.assert_close(latents, expected)
     calls["pi"].clear()
+    calls["Q"].clear()
     algo.actor_loss(latents, batch.observations, batch.mask)
-    th.testing.assert_close(calls["pi"][0][0], expected)  # pi(.|h_i) in the actor loss
+    (q_input, _), = calls["Q"]
+    th.testing.assert_close(q_input, expected)  # Q(h_i, z ~ pi(.|h_i)) in the actor loss
+    pi_inputs = [h for h, _ in calls["pi"]]
+    assert any(th.allclose(h, expected, atol=1e-5) for h in pi_inputs)  # the value term's pi(.|h_i)
+    with th.no_grad():
+        real = wm.encode(batch.observations)
+    assert any(th.allclose(h, real, atol=1e-5) for h in pi_inputs)  # the KL's pi(.|E(s_i)), on the real states
 
 
 def test_fine_tuning_the_encoder_leaves_the_prior_alone():

@@ -269,7 +269,7 @@ def test_shipped_configs_hold_valid_hyperparameters():
         policy, kwargs = prepare_hyperparameters(spec, hyperparams)
         assert policy == "MlpPolicy" and kwargs["policy_kwargs"] == {"net_arch": [256, 256]}
         assert kwargs["batch_size"] == 128 and kwargs["tau"] == 0.005 and kwargs["learning_rate"] == 3e-4
-    assert read_config(get_algo("spirl").config_path(), MAZE)["target_kl"] == 10.0
+    assert read_config(get_algo("spirl").config_path(), MAZE)["target_kl"] == 1.0  # SPiRL's maze value
 
 
 def test_registry_entries():

@@ -7,7 +7,9 @@ default: &spirl
   gamma: 0.99                                  # DESIGN: 0.99 per skill
   tau: 0.005                                   # DESIGN: tau 5e-3
   batch_size: 128                              # DESIGN: batch 128
-  target_kl: 10.0                              # DESIGN: target KL 10 (the original SPiRL maze config used 1)
+  target_kl: 1.0                               # SPiRL maze config (clvrai/spirl hrl/maze/spirl: p=1). Not DESIGN's 10 (SkiMo's
+                                               # SPiRL run): with 10 the critic overestimated (Q ~250 > max 100 at
+                                               # 0.3M) and success fell to 0; with 1 it reached 0.7 at 0.2M (seed 0)
   kl_coef: auto                                # DESIGN: alpha tuned automatically; starts at 1.0 as SB3's ent_coef
   buffer_size: 1000000                         # SB3 default; skill transitions, i.e. up to 10M env steps
   learning_starts: 1000                        # ours (not in DESIGN): 100 skills by the prior-like actor first

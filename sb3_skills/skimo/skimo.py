@@ -7,9 +7,9 @@ h_{i+1} = D(h_i, z_i):
 - model loss  sum_i rho^i [c_L ||D(h_i, z_i) - E_target(s_{i+1})||^2 + c_R (R(h_i, z_i) - r_i)^2
   + c_Q sum_q (Q_q(h_i, z_i) - y_i)^2],  y_i = r_i + gamma (1 - term_i) min_q Q_target_q(E_target(s_{i+1}), z'),
   z' ~ pi(.|E_target(s_{i+1}));
-- actor loss  sum_i rho^i [alpha KL(pi(.|h_i) || p(.|E_0(s_i))) - min_q Q_q(h_i, z~pi(.|h_i))] on the rollout
-  latents h_i (detached), with the prior on the frozen pretrained encoder E_0 of the real states s_i (see
-  :mod:`sb3_skills.skimo.policies` for why not on h_i);
+- actor loss  sum_i rho^i [alpha KL(pi(.|E(s_i)) || p(.|E_0(s_i))) - min_q Q_q(h_i, z~pi(.|h_i))]: the value
+  term on the rollout latents h_i (detached), the KL on the real states s_i, with the prior on the frozen
+  pretrained encoder E_0 (see :meth:`SkiMo.actor_loss` and :mod:`sb3_skills.skimo.policies` for why);
 - alpha tuned towards the target divergence: min over log alpha of -log alpha (KL - target) (SAC's entropy
   tuning with KL for -log pi).
 
@@ -282,16 +282,21 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
     def actor_loss(
         self, latents: th.Tensor, observations: th.Tensor, mask: th.Tensor
     ) -> tuple[th.Tensor, th.Tensor]:
-        """sum_i rho^i [alpha KL(pi(.|h_i) || p(.|E_0(s_i))) - min_q Q_q(h_i, z ~ pi(.|h_i))] on detached rollout
-        latents h_i (B, N, hdim) and the real states s_i (B, N, obs_dim).
+        """sum_i rho^i [alpha KL(pi(.|E(s_i)) || p(.|E_0(s_i))) - min_q Q_q(h_i, z ~ pi(.|h_i))]: the value term on the
+        detached rollout latents h_i (B, N, hdim), the KL on the encoded real states s_i (B, N, obs_dim).
+
+        The prior reads real states (through E_0, :mod:`sb3_skills.skimo.policies`), so the KL is taken where the
+        actor reads the same states, E(s_i), which is also where it acts: on the rollout latents it carried the
+        model's prediction error (measured on the maze at 0.1M env steps: KL 5 to 17 nats on h_1..h_9 against
+        1.5 to 2.3 on E(s_i)), which the actor cannot reduce, so alpha rose without end.
 
         :return: the loss and the mean KL over the real steps (detached, for alpha's update)
         """
         wm = self.policy.world_model
-        h = latents.detach()
-        dist = wm.pi(h)
-        kl = kl_squashed(dist, wm.prior(observations))  # (B, N)
-        q = wm.Q(h, dist.rsample())
+        with th.no_grad():
+            encoded, prior = wm.encode(observations), wm.prior(observations)
+        kl = kl_squashed(wm.pi(encoded), prior)  # (B, N)
+        q = wm.Q(latents.detach(), wm.pi(latents.detach()).rsample())
         weight = self.rho ** th.arange(mask.shape[1], device=mask.device) * mask
         alpha = self.log_kl_coef.exp().detach()
         loss = (weight * (alpha * kl - q)).sum(1).mean() / mask.shape[1]

@@ -55,7 +55,8 @@ class SPiRL(EnvStepCountingMixin, OffPolicyAlgorithm):
     :param train_freq: update every ``train_freq`` skills (or ``(n, "episode")``)
     :param gradient_steps: gradient steps per update (-1: as many as skills collected)
     :param kl_coef: alpha; "auto" tunes it from 1.0, "auto_0.1" from 0.1, a float fixes it
-    :param target_kl: delta, the divergence that the tuning of alpha aims at
+    :param target_kl: delta, the divergence that the tuning of alpha aims at (1: SPiRL's maze value; SkiMo's
+        SPiRL runs used 10, which made the critic overestimate on this maze, zoo_configs/spirl.yml)
     :param target_update_interval: gradient steps between target-critic updates
     :param replay_buffer_class: replay buffer class (None: SB3's ReplayBuffer)
     :param replay_buffer_kwargs: keywords of the replay buffer
@@ -87,7 +88,7 @@ class SPiRL(EnvStepCountingMixin, OffPolicyAlgorithm):
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
         kl_coef: str | float = "auto",
-        target_kl: float = 10.0,
+        target_kl: float = 1.0,
         target_update_interval: int = 1,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
