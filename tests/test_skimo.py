@@ -59,7 +59,8 @@ def test_world_model_starts_from_the_skill_checkpoint():
         for p in g["params"]
     }
     assert not optimised & {id(p) for p in wm.prior_net.parameters()}
-    assert optimised >= {id(p) for p in wm.actor.parameters()} | {id(p) for p in wm.encoder.parameters()}
+    assert optimised >= {id(p) for p in wm.actor.parameters()} | {id(p) for p in wm.dynamics.parameters()}
+    assert not optimised & {id(p) for p in wm.encoder.parameters()}  # frozen by default with skills
     h, z = th.randn(5, 16), th.rand(5, 10)
     assert th.equal(wm.reward(h, z), th.zeros(5)) and th.equal(wm.Q(h, z, both=True), th.zeros(2, 5))
 
@@ -78,7 +79,8 @@ def test_short_run_trains_saves_loads_and_plans_the_same(tmp_path):
     algo.learn(400)
     assert algo.num_timesteps == 400 and algo.replay_buffer.size() == 40
     assert algo._n_updates == 6  # 2 updates after each of the rollouts ending at 200, 300 and 400 env steps
-    assert not th.equal(algo.policy.world_model.encoder[0].weight, skills.encoder[0].weight)  # fine-tuned
+    wm = algo.policy.world_model
+    assert not th.equal(wm.dynamics[0].weight, skills.dynamics[0].weight)  # fine-tuned (E is frozen)
     algo.train(gradient_steps=1, batch_size=4)
     logged = algo.logger.name_to_value
     for key in (
@@ -194,7 +196,7 @@ def test_each_loss_term_reads_its_own_rollout_latent():
 
 def test_fine_tuning_the_encoder_leaves_the_prior_alone():
     """The prior reads the frozen pretrained encoder E_0: updates move E (and pi) but not p(z | E_0(s))."""
-    algo, skills, _ = maze_skimo(learning_starts=10_000)
+    algo, skills, _ = maze_skimo(learning_starts=10_000, train_encoder=True)
     algo.learn(200)
     wm = algo.policy.world_model
     obs = algo.replay_buffer.sample_sequences(16, 1).observations[:, 0]
@@ -206,6 +208,25 @@ def test_fine_tuning_the_encoder_leaves_the_prior_alone():
         assert not th.allclose(wm.encode(obs), encoded)
         th.testing.assert_close(wm.prior(obs).base_mean, prior)
     th.testing.assert_close(prior, pretrained)
+
+
+def test_pretrained_encoder_is_frozen_by_default_and_trained_when_flat():
+    algo, skills, _ = maze_skimo(learning_starts=10_000)
+    algo.learn(200)
+    wm = algo.policy.world_model
+    before = {name: p.clone() for name, p in wm.named_parameters()}
+    algo.train(gradient_steps=5, batch_size=8)
+    changed = {name for name, p in wm.named_parameters() if not th.equal(p, before[name])}
+    assert not any(name.startswith(("encoder.", "target_encoder.")) for name in changed)
+    assert any(name.startswith("dynamics.") for name in changed)  # D is still fine-tuned
+    for name, p in wm.encoder.named_parameters():
+        th.testing.assert_close(p, dict(skills.encoder.named_parameters())[name])
+
+    flat = SkiMo("SkiMoPolicy", gym.make("sb3_skills/PointMaze40-v0"), **{**TINY, "learning_starts": 50})
+    encoder = [p.clone() for p in flat.policy.world_model.encoder.parameters()]
+    flat.learn(100)
+    assert flat._n_updates > 0
+    assert not all(th.equal(a, b) for a, b in zip(encoder, flat.policy.world_model.encoder.parameters()))
 
 
 def test_kl_coefficient_moves_toward_the_target():

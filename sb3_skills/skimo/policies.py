@@ -162,18 +162,16 @@ class SkillWorldModel(nn.Module):
         return self._squashed_gaussian(self.prior_net(self.prior_encoder(self.normalizer(obs))))
 
     def model_parameters(self) -> list[nn.Parameter]:
-        """What the model loss trains: E, D, R and the twin Q."""
-        return [
-            *self.encoder.parameters(),
-            *self.dynamics.parameters(),
-            *self.reward_head.parameters(),
-            *self.qs.parameters(),
-        ]
+        """What the model loss trains: E (unless frozen), D, R and the twin Q."""
+        modules = (self.encoder, self.dynamics, self.reward_head, self.qs)
+        return [p for module in modules for p in module.parameters() if p.requires_grad]
 
     @th.no_grad()
     def update_targets(self, tau: float) -> None:
-        """E_target <- (1 - tau) E_target + tau E, and the same for Q_target."""
-        polyak_update(self.encoder.parameters(), self.target_encoder.parameters(), tau)
+        """E_target <- (1 - tau) E_target + tau E (unless E is frozen: the update would only add rounding), and the
+        same for Q_target."""
+        if any(p.requires_grad for p in self.encoder.parameters()):
+            polyak_update(self.encoder.parameters(), self.target_encoder.parameters(), tau)
         polyak_update(self.qs.parameters(), self.target_qs.parameters(), tau)
 
 
@@ -199,6 +197,8 @@ class SkiMoPolicy(BasePolicy):
         latent_dim come from the spaces)
     :param planner_kwargs: :class:`~sb3_skills.skimo.planner.PlannerConfig` fields
     :param use_planner: plan with CEM; False acts with the actor (the skimo_no_cem ablation)
+    :param train_encoder: let the model loss fine-tune E; False freezes it (:class:`~sb3_skills.SkiMo`'s
+        ``train_encoder`` says why that is its default with skills)
     :param planner_seed: seed of the deterministic planner's noise
     """
 
@@ -212,6 +212,7 @@ class SkiMoPolicy(BasePolicy):
         world_model_kwargs: dict[str, Any] | None = None,
         planner_kwargs: dict[str, Any] | None = None,
         use_planner: bool = True,
+        train_encoder: bool = True,
         planner_seed: int = 0,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -227,6 +228,7 @@ class SkiMoPolicy(BasePolicy):
         self.world_model_kwargs = world_model_kwargs or {}
         self.planner_kwargs = planner_kwargs or {}
         self.use_planner = use_planner
+        self.train_encoder = train_encoder
         self.planner_seed = planner_seed
         self.skills: SkillModel | None = None
         sizes: dict[str, Any] = {"learned_prior": False}
@@ -250,6 +252,7 @@ class SkiMoPolicy(BasePolicy):
             observation_space.shape[0], latent_dim, **{**sizes, **self.world_model_kwargs}
         )
         self.world_model.normalizer.set(*bounds_normalizer(observation_space))
+        self.world_model.encoder.requires_grad_(train_encoder)
         self.planner = CEMPlanner(
             self.world_model, latent_dim, PlannerConfig.from_kwargs(self.planner_kwargs)
         )
@@ -271,6 +274,7 @@ class SkiMoPolicy(BasePolicy):
             world_model_kwargs=self.world_model_kwargs,
             planner_kwargs=self.planner_kwargs,
             use_planner=self.use_planner,
+            train_encoder=self.train_encoder,
             planner_seed=self.planner_seed,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,

@@ -69,6 +69,11 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
     :param kl_coef_lr: learning rate of log alpha
     :param max_grad_norm: gradient clipping of the model and the actor
     :param use_planner: act with CEM; False acts with the actor (skimo_no_cem)
+    :param train_encoder: fine-tune E with the model loss; None (default) freezes the pretrained E when starting
+        from ``skills`` and trains it when flat. Frozen by default because fine-tuning it at this learning rate
+        undid the skills on the maze (seed 0, no planner, 20 eval episodes): with E trained the actor's success
+        fell from the prior's 0.4 to 0.0 by 0.15M env steps and stayed there to 0.25M, while with E frozen it was
+        0.70, 0.45, 0.55 and 0.45 at 0.075M to 0.15M; D, R and Q are still fine-tuned
     :param planner_kwargs: :class:`~sb3_skills.skimo.planner.PlannerConfig` fields (gamma defaults to ``gamma``)
     :param policy_kwargs: more :class:`SkiMoPolicy` arguments (``world_model_kwargs`` override the sizes read
         from ``skills``); a loaded model exposes its skill model as :attr:`skills`
@@ -105,6 +110,7 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
         kl_coef_lr: float = 3e-4,
         max_grad_norm: float = 100.0,
         use_planner: bool = True,
+        train_encoder: bool | None = None,
         planner_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
@@ -147,6 +153,7 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
         self.kl_coef_lr = kl_coef_lr
         self.max_grad_norm = max_grad_norm
         self.use_planner = use_planner
+        self.train_encoder = train_encoder
         self.planner_kwargs = dict(planner_kwargs or {})
         self.planner_kwargs.setdefault("gamma", gamma)
 
@@ -154,7 +161,11 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
         if env is not None:
             self._check_spaces()
         self.skill_horizon = 1
-        self.policy_kwargs.update(planner_kwargs=self.planner_kwargs, use_planner=use_planner)
+        self.policy_kwargs.update(
+            planner_kwargs=self.planner_kwargs,
+            use_planner=use_planner,
+            train_encoder=self._initial_skills is None if train_encoder is None else train_encoder,
+        )
         if self._initial_skills is not None:
             self.skill_horizon = self._initial_skills.config.horizon
             self.policy_kwargs.update(
