@@ -25,6 +25,7 @@ default: &default
   kl_coef_lr: !!float 3e-4        # skimo.yaml alpha_lr
   max_grad_norm: 100.0            # skimo.yaml grad_clip
   use_planner: true               # skimo.yaml use_cem
+  train_encoder: false            # ours, not DESIGN (E fine-tuned): fine-tuning E undid the skills (SkiMo docstring)
   planner_kwargs:
     n_samples: 512                # skimo.yaml num_sample_traj
     n_policy: 25                  # skimo.yaml num_policy_traj

@@ -706,14 +706,22 @@ def resolve_model(path: Path, algo: str | None, best: bool) -> tuple[Path, dict[
 def rollout_episodes(
     model: BaseAlgorithm, env: gym.Env, n_episodes: int, deterministic: bool, seed: int
 ) -> list[dict[str, Any]]:
-    """Runs ``n_episodes`` with ``model.predict``; each: success, return, env steps, low-level observations."""
+    """Runs ``n_episodes`` with ``model.predict``; each: success, return, env steps, low-level observations.
+
+    ``predict``'s recurrent state goes back in with ``episode_start``, as in SB3's ``evaluate_policy``, so a
+    planner warm-starts from its previous plan as it does in the evaluations during training.
+    """
     episodes = []
     for episode in range(n_episodes):
         obs, _ = env.reset(seed=seed + episode)
         observations = [obs]
         total, steps, done, info = 0.0, 0, False, {}
+        state, episode_start = None, np.ones(1, dtype=bool)
         while not done:
-            action, _ = model.predict(obs, deterministic=deterministic)
+            action, state = model.predict(
+                obs, state=state, episode_start=episode_start, deterministic=deterministic
+            )
+            episode_start = np.zeros(1, dtype=bool)
             obs, reward, terminated, truncated, info = env.step(action)
             observations.append(obs)
             total += float(reward)

@@ -1,0 +1,345 @@
+"""Success rate over seeds: interquartile means with stratified-bootstrap intervals (rliable), per budget.
+
+The statistics follow Agarwal et al. (2021), "Deep RL at the Edge of the Statistical Precipice", through
+their library rliable: the interquartile mean (IQM, the mean of the middle 50 % of runs) is robust to an
+outlier seed yet uses more runs than the median, and the 95 % stratified-bootstrap interval says how much
+it would move with other seeds. With 1 to 3 seeds the IQM is taken over the runs there are (rliable's
+trimmed mean keeps them all) and ``n_seeds`` says how few they were.
+
+A run's success rate at a budget is its evaluation at the budget or the last one before it. An evaluation due
+at the budget runs at the first decision boundary at or after it (up to one skill, H env steps, later per
+env), so one within :data:`BUDGET_SLACK` env steps past the budget counts as at it. A run whose evaluations
+never reach the budget does not count for it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from sb3_skills.common.errors import UserError
+from sb3_skills.common.grid import GRID_FILE, RunFolder, best_run, runs_by_key, scan_runs
+from sb3_skills.common.machine import machine_description
+from sb3_skills.common.plots import load_eval_curve
+
+BUDGETS = (500_000, 1_000_000, 1_500_000, 2_000_000)
+# Env steps past a budget at which an evaluation still counts as at it (module docstring): one skill of
+# H = 10 env steps, for up to 10 envs
+BUDGET_SLACK = 100
+BOOTSTRAP_SEED = 0
+P_IMPROVEMENT_KEY = "p_improvement_skimo_vs_spirl"
+# Success rates that the SkiMo paper (Shi, Lim and Lee, CoRL 2022) reports on this maze, read off its curves,
+# by algorithm and budget: "~0.05" about, "0.55-0.6" a range
+PAPER_SUCCESS: dict[str, dict[int, str]] = {
+    "skimo": {1_000_000: "0.57", 1_500_000: "0.96"},
+    "spirl": {1_000_000: "~0.05", 1_500_000: "0.34", 2_000_000: "0.55-0.6"},
+    "skimo_no_cem": {500_000: "0.78"},
+    "skimo_no_joint": {budget: "~0" for budget in BUDGETS},
+    "tdmpc": {budget: "~0" for budget in BUDGETS},
+}
+
+
+def paper_value(text: str) -> float:
+    """The number of a :data:`PAPER_SUCCESS` entry: ``"~0.05"`` -> 0.05, ``"0.55-0.6"`` -> 0.575."""
+    low, _, high = text.lstrip("~").partition("-")
+    return (float(low) + float(high or low)) / 2
+
+
+@dataclass(frozen=True)
+class RunCurve:
+    """One run's evaluations: env steps (n,) and success rate (n,), with where it came from."""
+
+    algo: str
+    seed: int
+    folder: Path
+    env_steps: np.ndarray
+    success_rate: np.ndarray
+    eval_episodes: int
+    eval_freq: int | None
+    wall_clock_s: float | None
+
+
+def wall_clock_seconds(folder: Path) -> float | None:
+    """Training time of a run from ``time/time_elapsed`` of its progress CSVs (one per start or resume).
+
+    SB3 restarts that clock at each ``learn``, so the run's time is the sum of each CSV's last value; the
+    minutes between a killed run's last checkpoint and the kill are not counted.
+    """
+    total, found = 0.0, False
+    for path in sorted(folder.glob("progress*.csv")):
+        try:
+            column = pd.read_csv(path, usecols=["time/time_elapsed"])["time/time_elapsed"].dropna()
+        except (ValueError, OSError, pd.errors.EmptyDataError):
+            continue
+        if len(column):
+            total, found = total + float(column.iloc[-1]), True
+    return total if found else None
+
+
+def load_run_curves(grid_folder: str | Path, env_id: str | None = None) -> tuple[list[RunCurve], list[str]]:
+    """The curve of every run under ``grid_folder`` with evaluations, one per (algo, seed), and warnings.
+
+    Where an (algo, seed) has several run folders (a run started twice by hand), the one the grid would
+    continue (:func:`~sb3_skills.common.grid.best_run`) counts, and a warning names the others.
+    """
+    notes: list[str] = []
+    curves = []
+    for (algo, seed), runs in sorted(runs_by_key(scan_runs(grid_folder, env_id)).items()):
+        with_evals = [run for run in runs if (run.path / "evaluations.npz").is_file()]
+        run = best_run(with_evals)
+        if run is None:
+            continue
+        if len(with_evals) > 1:
+            others = ", ".join(str(r.path) for r in with_evals if r is not run)
+            notes.append(f"{algo} seed {seed}: using {run.path}, not {others}")
+        curves.append(_curve(run))
+    return curves, notes
+
+
+def _curve(run: RunFolder) -> RunCurve:
+    curve = load_eval_curve(run.path)
+    with np.load(run.path / "evaluations.npz") as data:
+        eval_episodes = int(data["successes"].shape[1]) if data["successes"].ndim == 2 else 0
+    return RunCurve(
+        algo=run.algo,
+        seed=run.seed,
+        folder=run.path,
+        env_steps=np.asarray(curve.env_steps, dtype=np.int64),
+        success_rate=np.asarray(curve.success_rate, dtype=np.float64),
+        eval_episodes=eval_episodes,
+        eval_freq=run.args.get("eval_freq"),
+        wall_clock_s=wall_clock_seconds(run.path),
+    )
+
+
+def success_at(curve: RunCurve, budget: int, slack: int = BUDGET_SLACK) -> float | None:
+    """The run's success rate at ``budget`` env steps (module docstring); None if it has not got there."""
+    if len(curve.env_steps) == 0 or curve.env_steps.max() < budget:
+        return None
+    at_or_before = np.flatnonzero(curve.env_steps <= budget + slack)
+    if len(at_or_before) == 0:
+        return None
+    return float(curve.success_rate[at_or_before[-1]])
+
+
+def scores_at(curves: Sequence[RunCurve], algo: str, budget: int) -> tuple[np.ndarray, list[int]]:
+    """Success rates of ``algo``'s runs at ``budget``, shape (n_runs, 1) as rliable wants, and their seeds."""
+    pairs = [(c.seed, success_at(c, budget)) for c in curves if c.algo == algo]
+    kept = sorted((seed, value) for seed, value in pairs if value is not None)
+    return np.array([[value] for _, value in kept], dtype=np.float64).reshape(-1, 1), [s for s, _ in kept]
+
+
+@contextlib.contextmanager
+def _seeded_numpy(seed: int) -> Iterator[np.random.RandomState]:
+    """A RandomState for rliable, with numpy's global generator seeded too and restored afterwards: rliable's
+    stratified bootstrap draws its indices with ``np.random.choice``, not from the state it is given."""
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            # arch deprecates RandomState arguments, which is what rliable 1.2 passes
+            warnings.simplefilter("ignore", FutureWarning)
+            yield np.random.RandomState(seed)
+    finally:
+        np.random.set_state(saved)
+
+
+def iqm_intervals(
+    scores: dict[str, np.ndarray], reps: int = 10_000, seed: int = BOOTSTRAP_SEED
+) -> dict[str, tuple[float, float, float]]:
+    """IQM and its 95 % stratified-bootstrap interval (iqm, low, high) for each score matrix (n_runs, n_tasks)
+    with at least one run."""
+    from rliable import library, metrics  # imported here: it pulls in arch and scipy, slow for other callers
+
+    present = {key: value for key, value in scores.items() if len(value) > 0}
+    if not present:
+        return {}
+    with _seeded_numpy(seed) as state:
+        points, intervals = library.get_interval_estimates(
+            present, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=state
+        )
+    estimates = {}
+    for key in present:
+        low, high = np.ravel(intervals[key])
+        estimates[key] = (float(np.ravel(points[key])[0]), float(low), float(high))
+    return estimates
+
+
+def probability_of_improvement(
+    x: np.ndarray, y: np.ndarray, reps: int = 10_000, seed: int = BOOTSTRAP_SEED
+) -> tuple[float, float, float]:
+    """P(X > Y) of a random run of X against one of Y (ties count half), with its 95 % interval from an
+    independent stratified bootstrap of both (so the seed counts may differ)."""
+    from rliable import library, metrics
+
+    with _seeded_numpy(seed) as state:
+        points, intervals = library.get_interval_estimates(
+            {"x,y": [x, y]}, metrics.probability_of_improvement, reps=reps, random_state=state
+        )
+    low, high = np.ravel(intervals["x,y"])
+    return float(np.ravel(points["x,y"])[0]), float(low), float(high)
+
+
+def _ordered_algos(curves: Sequence[RunCurve], algos: Sequence[str] | None) -> list[str]:
+    if algos is not None:
+        return list(algos)
+    from sb3_skills.common.grid import DEFAULT_ALGOS
+
+    found = {c.algo for c in curves}
+    return [a for a in DEFAULT_ALGOS if a in found] + sorted(found - set(DEFAULT_ALGOS))
+
+
+def _machine(grid_folder: Path) -> str:
+    """The machine of the grid's latest invocation (grid.yml), else this one."""
+    try:
+        entries = yaml.safe_load((grid_folder / GRID_FILE).read_text())
+        return str(entries[-1]["machine"])
+    except (OSError, yaml.YAMLError, TypeError, KeyError, IndexError):
+        return machine_description()
+
+
+def aggregate(
+    curves: Sequence[RunCurve],
+    algos: Sequence[str] | None = None,
+    budgets: Sequence[int] = BUDGETS,
+    reps: int = 10_000,
+    seed: int = BOOTSTRAP_SEED,
+    machine: str | None = None,
+) -> dict[str, Any]:
+    """The content of ``benchmarks/maze_success.json`` (see scripts/aggregate.py) from the runs' curves."""
+    result: dict[str, Any] = {}
+    scores: dict[tuple[str, int], np.ndarray] = {}
+    for algo in _ordered_algos(curves, algos):
+        result[algo] = {}
+        by_budget = {budget: scores_at(curves, algo, budget) for budget in budgets}
+        estimates = iqm_intervals({str(b): s for b, (s, _) in by_budget.items()}, reps, seed)
+        for budget, (values, seeds) in by_budget.items():
+            scores[algo, budget] = values
+            iqm, low, high = estimates.get(str(budget), (None, None, None))
+            result[algo][str(budget)] = {
+                "iqm": iqm, "ci_low": low, "ci_high": high, "n_seeds": len(seeds), "seeds": seeds,
+            }  # fmt: skip
+    result[P_IMPROVEMENT_KEY] = _p_improvement(scores, budgets, reps, seed)
+    result["protocol"] = protocol(curves, budgets, reps, seed, machine)
+    return result
+
+
+def _p_improvement(
+    scores: dict[tuple[str, int], np.ndarray], budgets: Sequence[int], reps: int, seed: int
+) -> dict[str, Any] | None:
+    """P(SkiMo > SPiRL) at the largest budget where both have runs; None where no budget has both."""
+    both = [b for b in budgets if len(scores.get(("skimo", b), ())) and len(scores.get(("spirl", b), ()))]
+    if not both:
+        return None
+    budget = max(both)
+    x, y = scores["skimo", budget], scores["spirl", budget]
+    value, low, high = probability_of_improvement(x, y, reps, seed)
+    return {
+        "value": value, "ci_low": low, "ci_high": high, "budget": budget,
+        "n_seeds": {"skimo": len(x), "spirl": len(y)},
+    }  # fmt: skip
+
+
+def protocol(
+    curves: Sequence[RunCurve], budgets: Sequence[int], reps: int, seed: int, machine: str | None = None
+) -> dict[str, Any]:
+    """How the numbers were made: evaluation, seeds, budgets, statistics, machine and wall-clock per run."""
+    by_algo: dict[str, list[RunCurve]] = {}
+    for curve in curves:
+        by_algo.setdefault(curve.algo, []).append(curve)
+    episodes = sorted({c.eval_episodes for c in curves})
+    frequencies = sorted({c.eval_freq for c in curves if c.eval_freq is not None})
+    wall_clock: dict[str, Any] = {}
+    for algo, runs in by_algo.items():
+        timed = [
+            (c.wall_clock_s, int(c.env_steps.max())) for c in runs if c.wall_clock_s and len(c.env_steps)
+        ]
+        if timed:
+            seconds = np.array([t for t, _ in timed])
+            steps = np.array([s for _, s in timed])
+            wall_clock[algo] = {
+                "median_hours": round(float(np.median(seconds)) / 3600, 2),
+                "median_env_steps": int(np.median(steps)),
+                "median_env_steps_per_s": round(float(np.median(steps / seconds)), 1),
+                "runs": len(timed),
+            }
+    return {
+        "eval_episodes": episodes[0] if len(episodes) == 1 else episodes,
+        "eval_freq": frequencies[0] if len(frequencies) == 1 else frequencies,
+        "deterministic_eval": True,
+        "metric": "success rate of the evaluation at or last before each budget",
+        "budget_slack_env_steps": BUDGET_SLACK,
+        "aggregate": "interquartile mean over seeds (rliable.metrics.aggregate_iqm)",
+        "interval": "95% stratified bootstrap (rliable.library.get_interval_estimates)",
+        "bootstrap_reps": reps,
+        "bootstrap_seed": seed,
+        "budgets": list(budgets),
+        "seeds": {algo: sorted(c.seed for c in runs) for algo, runs in by_algo.items()},
+        "env_steps_reached": {
+            algo: sorted(int(c.env_steps.max()) for c in runs) for algo, runs in by_algo.items()
+        },
+        "machine": machine or machine_description(),
+        "wall_clock_per_run": wall_clock,
+    }
+
+
+def curve_estimates(
+    curves: Sequence[RunCurve],
+    algos: Sequence[str] | None = None,
+    step: int | None = None,
+    reps: int = 2_000,
+    seed: int = BOOTSTRAP_SEED,
+) -> dict[str, dict[str, list[Any]]]:
+    """IQM and 95 % interval of success rate against env steps, every ``step`` env steps (default: the most
+    common evaluation interval), per algorithm, for sample-efficiency plots."""
+    if not curves:
+        return {}
+    if step is None:
+        gaps = np.concatenate(
+            [np.diff(c.env_steps) for c in curves if len(c.env_steps) > 1] or [np.array([0])]
+        )
+        # evaluations land up to a skill past each multiple of the frequency: round to a whole thousand
+        step = int(max(round(float(np.median(gaps)) / 1000) * 1000, 1000)) if gaps.max() > 0 else 1000
+    end = max(int(c.env_steps.max()) for c in curves if len(c.env_steps))
+    grid = list(range(step, end + BUDGET_SLACK + 1, step)) or [end]
+    result = {}
+    for algo in _ordered_algos(curves, algos):
+        per_step = {s: scores_at(curves, algo, s) for s in grid}
+        estimates = iqm_intervals({str(s): values for s, (values, _) in per_step.items()}, reps, seed)
+        kept = [s for s in grid if str(s) in estimates]
+        result[algo] = {
+            "env_steps": kept,
+            "iqm": [estimates[str(s)][0] for s in kept],
+            "ci_low": [estimates[str(s)][1] for s in kept],
+            "ci_high": [estimates[str(s)][2] for s in kept],
+            "n_seeds": [len(per_step[s][1]) for s in kept],
+        }
+    return result
+
+
+def aggregate_grid(
+    grid_folder: str | Path,
+    env_id: str | None = None,
+    algos: Sequence[str] | None = None,
+    budgets: Sequence[int] = BUDGETS,
+    reps: int = 10_000,
+    curve_reps: int = 2_000,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[dict[str, Any], dict[str, Any], list[str]]:
+    """``aggregate`` and ``curve_estimates`` of every run under ``grid_folder``, and the loading warnings."""
+    grid_folder = Path(grid_folder)
+    curves, notes = load_run_curves(grid_folder, env_id)
+    if not curves:
+        raise UserError(
+            f"{grid_folder} holds no run folder with evaluations (LOG_FOLDER/ALGO/ENV_N/evaluations.npz)."
+        )
+    success = aggregate(curves, algos, budgets, reps, seed, _machine(grid_folder))
+    return success, curve_estimates(curves, algos, reps=curve_reps, seed=seed), notes

@@ -1,0 +1,77 @@
+"""Aggregates a benchmark grid: success-rate IQM with 95% intervals per algorithm and budget (rliable).
+
+    python scripts/aggregate.py          # logs/benchmark -> benchmarks/maze_success.json, maze_curves.json
+
+benchmarks/maze_success.json: for each algorithm and budget (env steps, "500000" ... "2000000"): ``iqm``,
+``ci_low``, ``ci_high``, ``n_seeds`` (and ``seeds``); ``p_improvement_skimo_vs_spirl`` (``value``, its
+interval, the ``budget``: the largest where both have runs); ``protocol``. benchmarks/maze_curves.json:
+the IQM and interval against env steps, which scripts/plot.py draws. Partial grids aggregate too: a run
+counts at the budgets it has reached. The bootstrap is seeded, so the same runs give the same file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from sb3_skills.common.aggregate import BOOTSTRAP_SEED, BUDGETS, P_IMPROVEMENT_KEY, aggregate_grid
+from sb3_skills.common.cli import run_main
+from sb3_skills.common.experiment import DEFAULT_ENV
+from sb3_skills.common.files import atomic_write_bytes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "-f", "--log-folder", default="logs/benchmark", help="the grid (default: logs/benchmark)"
+    )
+    parser.add_argument("--env", default=DEFAULT_ENV, help=f"(default: {DEFAULT_ENV})")
+    parser.add_argument("--algos", nargs="+", default=None, help="(default: every algorithm with runs)")
+    parser.add_argument(
+        "--budgets", nargs="+", type=int, default=list(BUDGETS), help="env steps (default: 0.5M 1M 1.5M 2M)"
+    )
+    parser.add_argument(
+        "--reps", type=int, default=10_000, help="bootstrap resamples per interval (default: 10000)"
+    )
+    parser.add_argument(
+        "--curve-reps", type=int, default=2_000, help="bootstrap resamples per curve point (default: 2000)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=BOOTSTRAP_SEED, help=f"bootstrap seed (default: {BOOTSTRAP_SEED})"
+    )
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/maze_success.json"))
+    parser.add_argument("--curves-out", type=Path, default=Path("benchmarks/maze_curves.json"))
+    args = parser.parse_args()
+    success, curves, notes = aggregate_grid(
+        args.log_folder, args.env, args.algos, args.budgets, args.reps, args.curve_reps, args.seed
+    )
+    for note in notes:
+        print(f"note: {note}")
+    atomic_write_bytes(args.out, (json.dumps(success, indent=2) + "\n").encode())
+    atomic_write_bytes(args.curves_out, (json.dumps(curves, indent=1) + "\n").encode())
+    for algo, cells in success.items():
+        if algo in (P_IMPROVEMENT_KEY, "protocol"):
+            continue
+        row = []
+        for budget, cell in cells.items():
+            value = (
+                "-"
+                if cell["iqm"] is None
+                else f"{cell['iqm']:.2f} [{cell['ci_low']:.2f}, {cell['ci_high']:.2f}]"
+            )
+            row.append(f"{int(budget) / 1e6:g}M {value} n={cell['n_seeds']}")
+        print(f"{algo:<16} " + "  ".join(row))
+    p = success[P_IMPROVEMENT_KEY]
+    if p is not None:
+        print(
+            f"P(skimo > spirl) at {p['budget']} env steps: {p['value']:.2f} "
+            f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}]"
+        )
+    print(f"wrote {args.out} and {args.curves_out}")
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,118 @@
+"""Runs a grid of algorithms x seeds on the maze, each run as `scripts/train.py` in its own process.
+
+    python scripts/benchmark.py --algos skimo spirl --seeds 5 -n 2000000      # 5 seeds each, 2M env steps
+    python scripts/benchmark.py --algos skimo_no_cem skimo_no_joint skill_sac sac tdmpc --seeds 3 -n 1000000
+    python scripts/benchmark.py --dry-run                                    # what would run, and how
+
+Runs go to LOG_FOLDER/ALGO/ENV_N/ (zoo layout), their output to LOG_FOLDER/ALGO/seed_S.log. The grid is
+resumable: run the same command again and a finished run is skipped, an interrupted one continues from its
+last checkpoint (--save-freq), and one killed before its first checkpoint starts again in a fresh folder.
+Several grids (say, different seed counts per algorithm) can share one log folder, one after the other.
+Exits non-zero when a run failed; the others run on. Then: scripts/aggregate.py, scripts/plot.py and
+scripts/readme_results.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from sb3_skills.common.cli import run_main
+from sb3_skills.common.errors import UserError
+from sb3_skills.common.experiment import DEFAULT_ENV, parse_params
+from sb3_skills.common.grid import DEFAULT_ALGOS, Grid, GridConfig, parse_seeds, summary
+from sb3_skills.common.registry import get_algo
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument(
+        "--algos", nargs="+", default=list(DEFAULT_ALGOS), help=f"(default: {' '.join(DEFAULT_ALGOS)})"
+    )
+    p.add_argument(
+        "--seeds",
+        nargs="+",
+        default=["5"],
+        help="a count N (seeds 0..N-1), or seeds and ranges: 0 3 7-9 (default: 5)",
+    )
+    p.add_argument("--env", default=DEFAULT_ENV, help=f"(default: {DEFAULT_ENV})")
+    p.add_argument(
+        "-n",
+        "--n-timesteps",
+        type=int,
+        default=None,
+        help="env steps per run (default: each config's n_timesteps)",
+    )
+    p.add_argument("-f", "--log-folder", default="logs/benchmark", help="(default: logs/benchmark)")
+    p.add_argument(
+        "--eval-freq", type=int, default=50_000, help="env steps between evaluations (default: 50000)"
+    )
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default: 10)")
+    p.add_argument(
+        "--save-freq",
+        type=int,
+        default=50_000,
+        help="env steps between checkpoints, which an interrupted run resumes from (default: 50000)",
+    )
+    p.add_argument(
+        "-params", "--hyperparams", nargs="+", default=[], metavar="KEY:VALUE", help="passed to every run"
+    )
+    p.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 1, help="runs at a time (default: the core count)"
+    )
+    p.add_argument("--device", default="cpu", help="(default: cpu)")
+    p.add_argument("--num-threads", type=int, default=1, help="PyTorch threads per run (default: 1)")
+    p.add_argument(
+        "--status-every", type=float, default=600.0, help="seconds between progress reports (default: 600)"
+    )
+    p.add_argument(
+        "--dry-run", action="store_true", help="list what would run, and the commands; run nothing"
+    )
+    return p
+
+
+def main() -> None:
+    args = parser().parse_args()
+    for algo in args.algos:
+        get_algo(algo)  # an unknown name is an error before anything starts
+    if len(set(args.algos)) != len(args.algos):
+        raise UserError(f"--algos names an algorithm twice: {' '.join(args.algos)}.")
+    if args.n_timesteps is not None and args.n_timesteps <= 0:
+        raise UserError(f"-n/--n-timesteps must be a positive number of env steps, got {args.n_timesteps}.")
+    if args.save_freq <= 0:
+        raise UserError("--save-freq must be positive: without checkpoints an interrupted run cannot resume.")
+    parse_params(args.hyperparams)  # malformed -params fail here, not in every run
+    config = GridConfig(
+        algos=tuple(args.algos),
+        seeds=tuple(parse_seeds(args.seeds)),
+        log_folder=Path(args.log_folder),
+        env=args.env,
+        train_script=Path(__file__).resolve().with_name("train.py"),
+        n_timesteps=args.n_timesteps,
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        save_freq=args.save_freq,
+        hyperparams=tuple(args.hyperparams),
+        device=args.device,
+        num_threads=args.num_threads,
+    )
+    grid = Grid(config, args.jobs, status_every=args.status_every)
+    if args.dry_run:
+        print("\n".join(grid.describe()))
+        return
+    try:
+        jobs = grid.run()
+    except KeyboardInterrupt:
+        jobs = grid.plan
+        print("\n".join(summary(jobs)[0]), file=sys.stderr)
+        sys.exit(130)
+    lines, ok = summary(jobs)
+    print("\n".join(lines))
+    if not ok:
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    run_main(main)

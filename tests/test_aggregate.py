@@ -1,0 +1,262 @@
+"""Aggregation of a benchmark grid on synthetic run folders of known IQM; the README's results section."""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from sb3_skills.common.aggregate import (
+    P_IMPROVEMENT_KEY,
+    aggregate,
+    aggregate_grid,
+    load_run_curves,
+    success_at,
+    wall_clock_seconds,
+)
+from sb3_skills.common.files import atomic_write_bytes
+from sb3_skills.common.grid import ABANDONED_FILE
+
+MAZE = "sb3_skills/PointMaze40-v0"
+RUN = "sb3_skills-PointMaze40-v0"
+REPS = 1_000  # enough for these checks, and fast
+REPO = Path(__file__).resolve().parents[1]
+
+
+def write_run(
+    root: Path,
+    algo: str,
+    seed: int,
+    steps: list[int],
+    success: list[float],
+    n_episodes: int = 10,
+    number: int | None = None,
+    done: bool = True,
+    elapsed: dict[str, float] | None = None,
+) -> Path:
+    """A run folder as scripts/train.py leaves it, with the evaluations ``success`` (rates) at ``steps``."""
+    base = root / algo
+    base.mkdir(parents=True, exist_ok=True)
+    number = number if number is not None else len(list(base.glob(f"{RUN}_*"))) + 1
+    folder = base / f"{RUN}_{number}"
+    folder.mkdir()
+    (folder / "config.yml").write_text(
+        yaml.safe_dump({"algo": algo, "env": MAZE, "seed": seed, "n_timesteps": max(steps)})
+    )
+    (folder / "args.yml").write_text(
+        yaml.safe_dump({"eval_freq": 50_000, "eval_episodes": n_episodes, "hyperparams": []})
+    )
+    successes = np.array([[i < round(rate * n_episodes) for i in range(n_episodes)] for rate in success])
+    buffer = io.BytesIO()  # the keys and shapes of EnvStepEvalCallback
+    np.savez(
+        buffer,
+        timesteps=np.array(steps),
+        results=100.0 * successes,
+        ep_lengths=np.where(successes, 500, 2000),
+        successes=successes,
+    )
+    atomic_write_bytes(folder / "evaluations.npz", buffer.getvalue())
+    if done:
+        (folder / f"{RUN}.zip").write_bytes(b"")
+    for name, seconds in (elapsed or {}).items():
+        (folder / name).write_text(
+            f"time/time_elapsed,time/total_timesteps\n{seconds / 2},10\n{seconds},20\n"
+        )
+    return folder
+
+
+def table(result, algo, budget):
+    return result[algo][str(budget)]
+
+
+def test_iqm_is_the_mean_of_the_middle_half_and_intervals_are_sane(tmp_path):
+    finals = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]
+    for seed, final in enumerate(finals):
+        write_run(tmp_path, "skimo", seed, [500_003, 1_000_002], [0.1, final])
+    curves, notes = load_run_curves(tmp_path)
+    result = aggregate(curves, budgets=[500_000, 1_000_000], reps=REPS)
+    assert notes == []
+    at_1m = table(result, "skimo", 1_000_000)
+    assert at_1m["iqm"] == pytest.approx(np.mean([0.2, 0.3, 0.4, 0.5]))  # the middle 4 of 8
+    assert 0.0 <= at_1m["ci_low"] < at_1m["iqm"] < at_1m["ci_high"] <= 0.7
+    assert at_1m["n_seeds"] == 8 and at_1m["seeds"] == list(range(8))
+    at_half = table(result, "skimo", 500_000)  # every seed the same: a point interval
+    assert at_half["iqm"] == at_half["ci_low"] == at_half["ci_high"] == pytest.approx(0.1)
+    assert result["protocol"]["eval_episodes"] == 10 and result["protocol"]["eval_freq"] == 50_000
+
+
+def test_the_interval_contains_the_population_iqm(tmp_path):
+    # success rates drawn uniformly from 0.2, 0.3, ..., 0.8: a symmetric population with IQM 0.5
+    rng = np.random.default_rng(3)
+    for seed in range(16):
+        write_run(tmp_path, "spirl", seed, [1_000_000], [rng.integers(2, 9) / 10])
+    result = aggregate(load_run_curves(tmp_path)[0], budgets=[1_000_000], reps=REPS)
+    cell = table(result, "spirl", 1_000_000)
+    assert cell["ci_low"] < 0.5 < cell["ci_high"] and cell["ci_high"] - cell["ci_low"] < 0.4
+
+
+def test_a_run_counts_only_at_the_budgets_it_has_reached(tmp_path):
+    write_run(tmp_path, "sac", 0, [450_000, 500_004, 900_000], [0.1, 0.2, 0.3], done=False)  # killed at 900k
+    write_run(tmp_path, "sac", 1, [450_000, 500_500, 1_000_000], [0.4, 0.5, 0.6])
+    curves = {c.seed: c for c in load_run_curves(tmp_path)[0]}
+    # an evaluation due at the budget lands a few env steps past it and counts; one well past does not
+    assert success_at(curves[0], 500_000) == pytest.approx(0.2)
+    assert success_at(curves[1], 500_000) == pytest.approx(0.4)
+    assert success_at(curves[0], 1_000_000) is None
+    result = aggregate(list(curves.values()), budgets=[500_000, 1_000_000, 2_000_000], reps=REPS)
+    assert table(result, "sac", 500_000)["n_seeds"] == 2
+    assert table(result, "sac", 1_000_000)["n_seeds"] == 1 and table(result, "sac", 1_000_000)[
+        "iqm"
+    ] == pytest.approx(0.6)
+    assert table(result, "sac", 2_000_000) == {
+        "iqm": None,
+        "ci_low": None,
+        "ci_high": None,
+        "n_seeds": 0,
+        "seeds": [],
+    }
+    assert result[P_IMPROVEMENT_KEY] is None  # neither skimo nor spirl ran
+
+
+def test_probability_of_improvement_at_the_largest_budget_both_reached(tmp_path):
+    for seed in range(5):
+        write_run(tmp_path, "skimo", seed, [500_000, 1_000_000, 1_500_000], [0.5, 0.8, 0.9])
+    for seed in range(4):
+        write_run(tmp_path, "spirl", seed, [500_000, 1_000_000, 1_500_000, 2_000_000], [0.0, 0.1, 0.1, 0.2])
+    result = aggregate(load_run_curves(tmp_path)[0], reps=REPS)
+    p = result[P_IMPROVEMENT_KEY]
+    assert p == {
+        "value": 1.0,
+        "ci_low": 1.0,
+        "ci_high": 1.0,
+        "budget": 1_500_000,
+        "n_seeds": {"skimo": 5, "spirl": 4},
+    }
+    assert list(result) == ["skimo", "spirl", P_IMPROVEMENT_KEY, "protocol"]  # the grid's order
+    assert result["protocol"]["env_steps_reached"] == {"skimo": [1_500_000] * 5, "spirl": [2_000_000] * 4}
+
+
+def test_the_output_is_reproducible_and_leaves_numpy_alone(tmp_path):
+    for seed, final in enumerate([0.1, 0.5, 0.3, 0.9, 0.6]):
+        write_run(tmp_path, "skimo", seed, [1_000_000], [final])
+        write_run(tmp_path, "spirl", seed, [1_000_000], [final / 2])
+    np.random.seed(123)
+    expected = np.random.rand()
+    np.random.seed(123)
+    first, curves_first, _ = aggregate_grid(tmp_path, MAZE, budgets=[1_000_000], reps=REPS, curve_reps=200)
+    assert np.random.rand() == expected  # the bootstrap seeded and restored numpy's global generator
+    second, curves_second, _ = aggregate_grid(tmp_path, MAZE, budgets=[1_000_000], reps=REPS, curve_reps=200)
+    assert first == second and curves_first == curves_second
+    assert (
+        0
+        < first[P_IMPROVEMENT_KEY]["ci_low"]
+        < first[P_IMPROVEMENT_KEY]["value"]
+        <= first[P_IMPROVEMENT_KEY]["ci_high"]
+    )
+    assert curves_first["skimo"]["env_steps"] == [1_000_000] and curves_first["skimo"]["n_seeds"] == [5]
+
+
+def test_abandoned_and_duplicate_runs(tmp_path):
+    abandoned = write_run(tmp_path, "sac", 0, [1_000_000], [1.0], done=False)
+    (abandoned / ABANDONED_FILE).write_text("reason: test\n")
+    write_run(tmp_path, "sac", 0, [500_000, 1_000_000], [0.2, 0.3])
+    write_run(tmp_path, "sac", 0, [500_000], [0.9])  # the same seed started again by hand, shorter
+    curves, notes = load_run_curves(tmp_path)
+    assert len(curves) == 1 and curves[0].folder.name == f"{RUN}_2"
+    assert len(notes) == 1 and f"{RUN}_3" in notes[0]
+    with pytest.raises(ValueError, match="holds no run folder with evaluations"):
+        aggregate_grid(tmp_path / "nothing")
+
+
+def test_wall_clock_adds_up_the_progress_logs_of_a_resumed_run(tmp_path):
+    folder = write_run(
+        tmp_path,
+        "skimo",
+        0,
+        [1_000_000],
+        [0.5],
+        elapsed={"progress.csv": 3600.0, "progress_from_500000.csv": 1800.0},
+    )
+    assert wall_clock_seconds(folder) == pytest.approx(5400.0)
+    result = aggregate(load_run_curves(tmp_path)[0], budgets=[1_000_000], reps=REPS, machine="test machine")
+    assert result["protocol"]["wall_clock_per_run"]["skimo"] == {
+        "median_hours": 1.5, "median_env_steps": 1_000_000, "median_env_steps_per_s": 185.2, "runs": 1,
+    }  # fmt: skip
+    assert result["protocol"]["machine"] == "test machine"
+
+
+def _readme_results():
+    spec = importlib.util.spec_from_file_location("readme_results", REPO / "scripts" / "readme_results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_readme_section_comes_from_the_json(tmp_path):
+    import json
+
+    for seed in range(5):
+        write_run(tmp_path / "grid", "skimo", seed, [500_000, 1_000_000], [0.2, 0.6])
+        write_run(tmp_path / "grid", "spirl", seed, [500_000, 1_000_000], [0.0, 0.1])
+    success, _, _ = aggregate_grid(tmp_path / "grid", budgets=[500_000, 1_000_000], reps=REPS, curve_reps=200)
+    bench = tmp_path / "benchmarks"
+    bench.mkdir()
+    (bench / "maze_success.json").write_text(json.dumps(success))
+    (bench / "planner.json").write_text(
+        json.dumps({"ms_per_decision": 117.94, "train_env_steps_per_s": 77.5})
+    )
+    readme_results = _readme_results()
+    section = readme_results.render(bench)
+    assert (
+        "| SkiMo | **0.20** [0.20, 0.20], 5 seeds | **0.60** [0.60, 0.60], 5 seeds (paper: 0.57) |" in section
+    )
+    assert (
+        "| SPiRL | **0.00** [0.00, 0.00], 5 seeds | **0.10** [0.10, 0.10], 5 seeds (paper: ~0.05) |"
+        in section
+    )
+    assert (
+        "| TD-MPC (flat SkiMo, H = 1) | - (paper: ~0) | - (paper: ~0) |" in section
+    )  # not run: the gap shows
+    assert "at 1M env steps (rliable's probability of improvement): **1.00**" in section
+    assert (
+        "10 deterministic evaluation episodes every 50k env steps" in section
+        and "seeds: skimo 0-4" in section
+    )
+    assert "118 ms per decision" in section and "77.5 env steps/s" in section
+    readme = f"# title\n\n{readme_results.START}\nold\n{readme_results.END}\n\n## next\n"
+    updated = readme_results.replace_section(readme, section)
+    assert updated.startswith(f"# title\n\n{readme_results.START}\n<!-- generated") and updated.endswith(
+        f"{readme_results.END}\n\n## next\n"
+    )
+    assert readme_results.replace_section(updated, section) == updated  # what --check compares
+    with pytest.raises(ValueError, match="results:start"):
+        readme_results.replace_section("# no markers\n", section)
+    assert "No benchmark grid has been aggregated yet" in readme_results.render(tmp_path / "empty")
+
+
+def test_the_aggregate_pictures_are_drawn_from_the_json(tmp_path):
+    from sb3_skills.common.benchmark_plots import budgets_with_runs, plot_intervals, plot_sample_efficiency
+
+    for seed in range(3):
+        write_run(tmp_path / "grid", "skimo", seed, [500_000, 1_000_000], [0.2, 0.6])
+        write_run(tmp_path / "grid", "sac", seed, [500_000], [0.0])
+    success, curves, _ = aggregate_grid(
+        tmp_path / "grid", budgets=[500_000, 1_000_000, 2_000_000], reps=200, curve_reps=200
+    )
+    assert budgets_with_runs(success) == ["500000", "1000000"]  # no run reached 2M: no panel for it
+    plot_sample_efficiency(curves, tmp_path / "curves.png")
+    plot_intervals(success, tmp_path / "intervals.png")
+    for name in ("curves.png", "intervals.png"):
+        assert (tmp_path / name).read_bytes().startswith(b"\x89PNG")
+
+
+def test_the_committed_readme_matches_the_committed_json():
+    """The README's results section is what scripts/readme_results.py makes of benchmarks/*.json today."""
+    readme_results = _readme_results()
+    readme = (REPO / "README.md").read_text()
+    section = readme_results.render(REPO / "benchmarks")
+    assert readme_results.replace_section(readme, section) == readme, "run python scripts/readme_results.py"

@@ -1,0 +1,269 @@
+"""The benchmark grid: what it finds in a log folder, what it runs, resumption, failures, one real resume."""
+
+from __future__ import annotations
+
+import io
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from sb3_skills.common.callbacks import RESUME_FILE
+from sb3_skills.common.errors import UserError
+from sb3_skills.common.experiment import new_run_folder
+from sb3_skills.common.grid import (
+    ABANDONED_FILE,
+    GRID_FILE,
+    Grid,
+    GridConfig,
+    grid_lock,
+    parse_seeds,
+    plan_grid,
+    summary,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+MAZE = "sb3_skills/PointMaze40-v0"
+RUN = "sb3_skills-PointMaze40-v0"
+
+
+def grid_config(log_folder: Path, seeds=(0, 1, 2, 3), algos=("sac",), **kwargs) -> GridConfig:
+    return GridConfig(
+        algos=tuple(algos), seeds=tuple(seeds), log_folder=log_folder, env=MAZE,
+        train_script=REPO / "scripts" / "train.py", n_timesteps=1000, **kwargs,
+    )  # fmt: skip
+
+
+def make_run(log_folder: Path, algo: str, seed: int, status: str, n_timesteps: int = 1000) -> Path:
+    """A run folder as train.py leaves it: ``done`` (final model), ``checkpoint`` (resume.yml) or ``dead``."""
+    folder = new_run_folder(log_folder, algo, MAZE)
+    (folder / "config.yml").write_text(yaml.safe_dump({"algo": algo, "env": MAZE, "seed": seed}))
+    args = {
+        "n_timesteps": n_timesteps,
+        "eval_freq": 50_000,
+        "eval_episodes": 10,
+        "save_freq": 50_000,
+        "hyperparams": [],
+    }
+    (folder / "args.yml").write_text(yaml.safe_dump(args))
+    if status in ("checkpoint", "done"):
+        (folder / "rl_model_500_steps.zip").write_bytes(b"")
+        (folder / RESUME_FILE).write_text(
+            yaml.safe_dump({"env_steps": 500, "model": "rl_model_500_steps.zip"})
+        )
+    if status == "done":
+        (folder / f"{RUN}.zip").write_bytes(b"")
+    return folder
+
+
+class FakeProcess:
+    """Stands for train.py: finishes after a few polls, leaving the run folder a real run would."""
+
+    running = 0
+    most_at_once = 0
+
+    def __init__(self, command: list[str], log, outcome: str) -> None:
+        self.command, self.log, self.outcome = command, log, outcome
+        self.pid = id(self)
+        self.polls = 0
+        self.returncode: int | None = None
+        FakeProcess.running += 1
+        FakeProcess.most_at_once = max(FakeProcess.most_at_once, FakeProcess.running)
+
+    def _flag(self, name: str) -> str:
+        return self.command[self.command.index(name) + 1]
+
+    def _end(self) -> int:
+        if "--resume" in self.command:
+            folder = Path(self._flag("--resume"))
+        else:
+            algo, seed = self._flag("--algo"), int(self._flag("--seed"))
+            folder = make_run(Path(self._flag("-f")), algo, seed, "checkpoint")
+        if self.outcome == "fail":
+            self.log.write(b"Training...\nerror: Training stopped: critic_loss became nan at env step 700.\n")
+            return 2
+        (folder / f"{RUN}.zip").write_bytes(b"")
+        return 0
+
+    def poll(self) -> int | None:
+        self.polls += 1
+        if self.returncode is None and self.polls >= 3:
+            self.returncode = self._end()
+            FakeProcess.running -= 1
+        return self.returncode
+
+    def terminate(self) -> None:
+        if self.returncode is None:
+            self.returncode = -15
+            FakeProcess.running -= 1
+
+    def wait(self, timeout: float | None = None) -> int:
+        assert self.returncode is not None
+        return self.returncode
+
+
+def fake_launcher(outcomes: dict[tuple[str, int], str] | None = None, launched: list | None = None):
+    FakeProcess.running = FakeProcess.most_at_once = 0
+
+    def launch(command: list[str], log) -> FakeProcess:
+        key = None
+        if "--resume" not in command:
+            key = (command[command.index("--algo") + 1], int(command[command.index("--seed") + 1]))
+        if launched is not None:
+            launched.append(command)
+        return FakeProcess(command, log, (outcomes or {}).get(key, "done"))
+
+    return launch
+
+
+def run_grid(config: GridConfig, jobs: int = 2, **kwargs) -> tuple[Grid, list, str]:
+    out = io.StringIO()
+    grid = Grid(config, jobs, launcher=fake_launcher(**kwargs), poll_interval=0.001, out=out)
+    return grid, grid.run(), out.getvalue()
+
+
+@pytest.fixture
+def interrupted_grid(tmp_path):
+    """A grid interrupted with seed 0 done, seed 1 at a checkpoint, seed 2 killed before its first one, seed 3
+    never started."""
+    logs = tmp_path / "logs"
+    done = make_run(logs, "sac", 0, "done")
+    checkpoint = make_run(logs, "sac", 1, "checkpoint")
+    dead = make_run(logs, "sac", 2, "dead")
+    make_run(logs, "spirl", 1, "done")  # another algorithm: not this grid's
+    return logs, done, checkpoint, dead
+
+
+def test_the_plan_of_an_interrupted_grid(interrupted_grid):
+    logs, done, checkpoint, _ = interrupted_grid
+    jobs = plan_grid(grid_config(logs))
+    assert [(job.seed, job.action) for job in jobs] == [
+        (0, "skip"),
+        (1, "resume"),
+        (2, "restart"),
+        (3, "new"),
+    ]
+    assert jobs[0].folder.path == done
+    resume = jobs[1].command
+    assert resume[1:4] == [str(REPO / "scripts" / "train.py"), "--resume", str(checkpoint)]
+    assert "-n" not in resume and "--seed" not in resume  # a resumed run keeps its own flags
+    assert "from 500 env steps" in jobs[1].note and "died before its first checkpoint" in jobs[2].note
+    new = jobs[3].command
+    for flag, value in [
+        ("--algo", "sac"),
+        ("--seed", "3"),
+        ("-n", "1000"),
+        ("--save-freq", "50000"),
+        ("-f", str(logs)),
+    ]:
+        assert new[new.index(flag) + 1] == value
+    assert "--resume" in Grid(grid_config(logs), 1).describe()[1]
+
+
+def test_resuming_an_interrupted_grid(interrupted_grid):
+    logs, _, checkpoint, dead = interrupted_grid
+    launched: list = []
+    _, jobs, out = run_grid(grid_config(logs), jobs=2, launched=launched)
+    assert [job.result for job in jobs] == ["done"] * 4
+    assert len(launched) == 3 and launched[0][2:4] == ["--resume", str(checkpoint)]  # seed 0 was skipped
+    assert FakeProcess.most_at_once == 2
+    assert (checkpoint / f"{RUN}.zip").is_file()  # continued in its own folder
+    assert (dead / ABANDONED_FILE).is_file() and not (dead / f"{RUN}.zip").exists()
+    restarted = next(job for job in jobs if job.seed == 2).folder.path
+    assert restarted != dead and (restarted / f"{RUN}.zip").is_file()
+    assert "start    sac seed 1: resume" in out and "done     sac seed 3" in out
+    log = (logs / "sac" / "seed_1.log").read_text()
+    assert log.startswith("\n=== ") and "--resume" in log
+    assert len(yaml.safe_load((logs / GRID_FILE).read_text())) == 1
+    # run again: everything is done, nothing starts, the abandoned folder stays out of it
+    _, jobs, out = run_grid(grid_config(logs), launched=(relaunched := []))
+    assert relaunched == [] and [job.action for job in jobs] == ["skip"] * 4
+    assert summary(jobs) == (["4/4 runs done, 0 failed, 0 interrupted"], True)
+
+
+def test_a_failed_run_is_reported_and_the_others_go_on(tmp_path):
+    config = grid_config(tmp_path / "logs", seeds=(0, 1, 2))
+    _, jobs, out = run_grid(config, jobs=1, outcomes={("sac", 1): "fail"})
+    assert [job.result for job in jobs] == ["done", "failed", "done"]
+    failed = jobs[1]
+    assert failed.returncode == 2 and "error: Training stopped: critic_loss became nan" in failed.message
+    assert "seed_1.log" in failed.message and "FAILED   sac seed 1" in out
+    lines, ok = summary(jobs)
+    assert (
+        not ok and lines[0] == "2/3 runs done, 1 failed, 0 interrupted" and "failed: sac seed 1" in lines[1]
+    )
+    # the failed run kept its checkpoint, so the next grid resumes it
+    assert [job.action for job in plan_grid(config)] == ["skip", "resume", "skip"]
+
+
+def test_an_interrupt_stops_the_running_runs(tmp_path):
+    config = grid_config(tmp_path / "logs", seeds=(0, 1, 2))
+    started: list[FakeProcess] = []
+    launch = fake_launcher()
+
+    def launch_then_interrupt(command, log):
+        if len(started) == 2:
+            raise KeyboardInterrupt
+        started.append(launch(command, log))
+        started[-1].polls = -(10**9)  # never finishes by itself
+        return started[-1]
+
+    grid = Grid(config, 3, launcher=launch_then_interrupt, poll_interval=0.001, out=io.StringIO())
+    with pytest.raises(KeyboardInterrupt):
+        grid.run()
+    assert all(process.returncode == -15 for process in started)
+    assert [job.result for job in grid.plan] == ["interrupted", "interrupted", "interrupted"]
+    assert summary(grid.plan)[1] is False
+
+
+def test_one_grid_at_a_time_per_folder(tmp_path):
+    logs = tmp_path / "logs"
+    with grid_lock(logs), pytest.raises(UserError, match="Another benchmark.py"):
+        Grid(grid_config(logs, seeds=(0,)), 1, launcher=fake_launcher(), out=io.StringIO()).run()
+    run_grid(grid_config(logs, seeds=(0,)))  # free again
+
+
+def test_seeds_and_flags():
+    assert parse_seeds(["5"]) == [0, 1, 2, 3, 4]
+    assert parse_seeds(["0", "3", "7-9"]) == [0, 3, 7, 8, 9]
+    assert parse_seeds(["3-3"]) == [3]
+    for bad in (["x"], ["2-a"], ["1", "1"], ["0"]):
+        with pytest.raises(UserError, match="--seeds"):
+            parse_seeds(bad)
+    with pytest.raises(UserError, match="--jobs"):
+        Grid(grid_config(Path("unused")), 0)
+
+
+def benchmark_main(argv: list[str], monkeypatch) -> int:
+    """scripts/benchmark.py in this process (its runs are train.py processes), returning its exit code."""
+    monkeypatch.setattr(sys, "argv", ["benchmark.py", *argv])
+    try:
+        runpy.run_path(str(REPO / "scripts" / "benchmark.py"), run_name="__main__")
+    except SystemExit as exit_info:
+        return int(exit_info.code or 0)
+    return 0
+
+
+def test_a_real_grid_resumes_a_run_through_train_py(tmp_path, monkeypatch, capsys):
+    """scripts/benchmark.py as a user runs it: one tiny SAC run, its final model removed as if killed after
+    its last checkpoint, then the same command again, which continues it with train.py --resume."""
+    logs = tmp_path / "logs"
+    argv = [
+        "--algos", "sac", "--seeds", "1", "-n", "200", "-f", str(logs), "--eval-freq", "-1",
+        "--save-freq", "100", "-params", "learning_starts:100", "buffer_size:1000", "batch_size:16",
+        "policy_kwargs:dict(net_arch=[32, 32])",
+    ]  # fmt: skip
+    assert benchmark_main(argv, monkeypatch) == 0
+    out = capsys.readouterr().out
+    folder = logs / "sac" / f"{RUN}_1"
+    assert "1/1 runs done" in out and (folder / f"{RUN}.zip").is_file()
+    (folder / f"{RUN}.zip").unlink()
+    assert benchmark_main(argv, monkeypatch) == 0
+    out = capsys.readouterr().out
+    assert "sac seed 0: resume" in out and (folder / f"{RUN}.zip").is_file()
+    assert not (logs / "sac" / f"{RUN}_2").exists()
+    assert len((folder / "command.txt").read_text().splitlines()) == 2  # the first command and the resume
+    log = (logs / "sac" / "seed_0.log").read_text()
+    assert log.count("\n=== ") == 2 and "--resume" in log and "Saved the final model" in log
