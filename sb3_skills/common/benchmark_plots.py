@@ -58,7 +58,8 @@ def plot_sample_efficiency(curves: dict[str, Any], out: Path) -> None:
             else curve["n_seeds"][0]
         )
         marker = "." if len(steps) < 30 else None  # few evaluations: show where they are
-        ax.plot(steps, curve["iqm"], color=color, marker=marker, label=f"{algo} ({n} seeds)")
+        seeds = "seed" if n == 1 else "seeds"
+        ax.plot(steps, curve["iqm"], color=color, marker=marker, label=f"{algo} ({n} {seeds})")
         ax.fill_between(steps, curve["ci_low"], curve["ci_high"], color=color, alpha=0.2, linewidth=0)
         for budget, text in PAPER_SUCCESS.get(algo, {}).items():
             if not text.startswith("~"):  # "about 0" curves would only clutter the axis
