@@ -44,21 +44,20 @@ def test_world_model_starts_from_the_skill_checkpoint():
         (wm.encoder, skills.encoder),
         (wm.target_encoder, skills.encoder),
         (wm.dynamics, skills.dynamics),
-        (wm.prior_net, skills.prior_net),
-        (wm.prior_encoder, skills.encoder),
         (wm.actor, skills.prior_net),
+        (algo.policy.skills, skills),
         (wm.normalizer, skills.normalizer),
     ]:
         for a, b in zip(mine.state_dict().values(), theirs.state_dict().values(), strict=True):
             assert th.equal(a, b)
-    assert not any(p.requires_grad for p in wm.prior_net.parameters())
+    assert not any(p.requires_grad for p in algo.policy.skills.parameters())
     optimised = {
         id(p)
         for opt in (algo.policy.model_optimizer, algo.policy.actor_optimizer)
         for g in opt.param_groups
         for p in g["params"]
     }
-    assert not optimised & {id(p) for p in wm.prior_net.parameters()}
+    assert not optimised & {id(p) for p in algo.policy.skills.parameters()}
     assert optimised >= {id(p) for p in wm.actor.parameters()} | {id(p) for p in wm.dynamics.parameters()}
     assert not optimised & {id(p) for p in wm.encoder.parameters()}  # frozen by default with skills
     h, z = th.randn(5, 16), th.rand(5, 10)
@@ -185,13 +184,15 @@ def test_each_loss_term_reads_its_own_rollout_latent():
     calls["pi"].clear()
     calls["Q"].clear()
     algo.actor_loss(latents, batch.observations, batch.mask)
-    (q_input, _), = calls["Q"]
+    ((q_input, _),) = calls["Q"]
     th.testing.assert_close(q_input, expected)  # Q(h_i, z ~ pi(.|h_i)) in the actor loss
     pi_inputs = [h for h, _ in calls["pi"]]
     assert any(th.allclose(h, expected, atol=1e-5) for h in pi_inputs)  # the value term's pi(.|h_i)
     with th.no_grad():
         real = wm.encode(batch.observations)
-    assert any(th.allclose(h, real, atol=1e-5) for h in pi_inputs)  # the KL's pi(.|E(s_i)), on the real states
+    assert any(
+        th.allclose(h, real, atol=1e-5) for h in pi_inputs
+    )  # the KL's pi(.|E(s_i)), on the real states
 
 
 def test_fine_tuning_the_encoder_leaves_the_prior_alone():
@@ -201,12 +202,12 @@ def test_fine_tuning_the_encoder_leaves_the_prior_alone():
     wm = algo.policy.world_model
     obs = algo.replay_buffer.sample_sequences(16, 1).observations[:, 0]
     with th.no_grad():
-        encoded, prior = wm.encode(obs), wm.prior(obs).base_mean
+        encoded, prior = wm.encode(obs), algo.policy.prior(obs).base_mean
         pretrained = skills.prior(obs).base_mean  # SkillModel.prior: p(z | E(s)) with the pretrained E
     algo.train(gradient_steps=20, batch_size=8)
     with th.no_grad():
         assert not th.allclose(wm.encode(obs), encoded)
-        th.testing.assert_close(wm.prior(obs).base_mean, prior)
+        th.testing.assert_close(algo.policy.prior(obs).base_mean, prior)
     th.testing.assert_close(prior, pretrained)
 
 
@@ -240,7 +241,7 @@ def test_kl_coefficient_moves_toward_the_target():
     with th.no_grad():
         wm.actor[-1].bias[:10] += 3.0  # pi's mean far from the prior's: KL > 3
     obs = algo.replay_buffer.sample_sequences(8, 1).observations[:, 0]
-    assert kl_squashed(wm.pi(wm.encode(obs)), wm.prior(obs)).mean() > algo.target_kl
+    assert kl_squashed(wm.pi(wm.encode(obs)), algo.policy.prior(obs)).mean() > algo.target_kl
     start = algo.log_kl_coef.item()
     algo.train(gradient_steps=5, batch_size=8)
     assert algo.log_kl_coef.item() > start
@@ -265,9 +266,9 @@ def test_flat_tdmpc_baseline_plans_raw_actions_from_scratch():
         **{**TINY, "learning_starts": 50, "train_every": 50},
     )
     wm = algo.policy.world_model
-    assert algo.skill_horizon == 1 and wm.prior_net is None and algo.skills is None
+    assert algo.skill_horizon == 1 and algo.skills is None
     np.testing.assert_allclose(wm.normalizer.mean.numpy(), [20.5, 20.5, 0, 0])
-    prior = wm.prior(th.zeros(3, 4))
+    prior = algo.policy.prior(th.zeros(3, 4))
     assert th.equal(prior.base_mean, th.zeros(3, 2)) and th.equal(prior.base_log_std, th.zeros(3, 2))
     algo.learn(150)
     assert algo._n_updates == 4

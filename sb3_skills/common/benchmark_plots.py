@@ -170,25 +170,15 @@ def load_for_rollout(run: RunFolder) -> tuple[AlgoSpec, Any, gym.Env, Path]:
 def skimo_rollout(
     model: Any, env: SkillEnv, seed: int
 ) -> tuple[dict[str, Any], list[tuple[np.ndarray, np.ndarray]]]:
-    """One deterministic SkiMo episode with the planner's warm start carried from decision to decision (as
-    ``rollout_episodes``), and the (observation, plan) of every decision."""
-    obs, _ = env.reset(seed=seed)
-    state, start = None, np.ones(1, dtype=bool)
-    decisions = []
-    done, info, steps = False, {}, 0
-    while not done:
-        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
-        start = np.zeros(1, dtype=bool)
+    """One deterministic SkiMo episode (``rollout_episodes``, warm start included) and the (observation, plan)
+    of every decision."""
+    decisions: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def record(obs: np.ndarray, state: Any) -> None:
         if state is not None:
             decisions.append((np.asarray(obs).copy(), np.asarray(state)[0].copy()))
-        obs, _, terminated, truncated, info = env.step(action)
-        steps += info.get("low_level_steps", 1)
-        done = terminated or truncated
-    episode = {
-        "success": bool(info.get("is_success", False)),
-        "length": steps,
-        "trajectory": env.episode_observations,
-    }
+
+    (episode,) = rollout_episodes(model, env, 1, deterministic=True, seed=seed, on_decision=record)
     return episode, decisions
 
 

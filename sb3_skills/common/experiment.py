@@ -704,12 +704,18 @@ def resolve_model(path: Path, algo: str | None, best: bool) -> tuple[Path, dict[
 
 
 def rollout_episodes(
-    model: BaseAlgorithm, env: gym.Env, n_episodes: int, deterministic: bool, seed: int
+    model: BaseAlgorithm,
+    env: gym.Env,
+    n_episodes: int,
+    deterministic: bool,
+    seed: int,
+    on_decision: collections.abc.Callable[[np.ndarray, Any], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Runs ``n_episodes`` with ``model.predict``; each: success, return, env steps, low-level observations.
 
     ``predict``'s recurrent state goes back in with ``episode_start``, as in SB3's ``evaluate_policy``, so a
     planner warm-starts from its previous plan as it does in the evaluations during training.
+    ``on_decision(obs, state)`` sees every observation acted on and the state ``predict`` returned for it.
     """
     episodes = []
     for episode in range(n_episodes):
@@ -722,6 +728,8 @@ def rollout_episodes(
                 obs, state=state, episode_start=episode_start, deterministic=deterministic
             )
             episode_start = np.zeros(1, dtype=bool)
+            if on_decision is not None:
+                on_decision(obs, state)
             obs, reward, terminated, truncated, info = env.step(action)
             observations.append(obs)
             total += float(reward)

@@ -1,15 +1,16 @@
 """SkiMo's latent world model and the policy that acts with it (DESIGN.md, "SkiMo").
 
 The world model is TD-MPC's (Hansen et al., 2022) over skills: h = E(s), h' = D(h, z), R(h, z) (the sum of the
-H rewards of skill z), twin Q_q(h, z) with target copies, an actor pi(z | h) and SkiMo's frozen skill prior
-p(z | h). :meth:`SkillWorldModel.init_from_skills` takes E, D, the input normaliser and p from a SkiMo skill
-checkpoint and starts pi as a copy of p; without one (the flat TD-MPC baseline) everything starts from scratch,
-the normaliser comes from the observation bounds, and p is the squashed N(0, I).
+H rewards of skill z), twin Q_q(h, z) with target copies and an actor pi(z | h).
+:meth:`SkillWorldModel.init_from_skills` takes E, D and the input normaliser from a SkiMo skill checkpoint and
+starts pi as a copy of its prior; without one (the flat TD-MPC baseline) everything starts from scratch and the
+normaliser comes from the observation bounds.
 
-The prior reads the state through a frozen copy E_0 of the pretrained encoder, p(z | E_0(s)), not through the
-fine-tuned E: the prior was trained on E_0's latents, and fine-tuning moves E far enough (measured on the maze:
-||E(s) - E_0(s)||^2 reached 40 % of ||E_0(s)||^2 within 500 updates) that p(z | E(s)) drifted 18 nats from
-p(z | E_0(s)), and an actor held near that drifted prior lost every skill worth taking.
+SkiMo's frozen skill prior is the skill model's own, :meth:`SkiMoPolicy.prior`: p(z | E_0(s)) through the
+pretrained encoder E_0, not through the world model's E. The prior was trained on E_0's latents, and fine-tuning
+moves E far enough (measured on the maze: ||E(s) - E_0(s)||^2 reached 40 % of ||E_0(s)||^2 within 500 updates)
+that p(z | E(s)) drifted 18 nats from p(z | E_0(s)), and an actor held near that drifted prior lost every skill
+worth taking. Without skills the prior is the squashed N(0, I).
 """
 
 from __future__ import annotations
@@ -58,8 +59,7 @@ def bounds_normalizer(space: spaces.Box) -> tuple[np.ndarray, np.ndarray]:
 
 
 class SkillWorldModel(nn.Module):
-    """E, E_target, D, R, twin Q and Q_target, the actor pi over latent states h, and the frozen prior p with
-    its frozen encoder E_0 over raw states.
+    """E, E_target, D, R, twin Q and Q_target and the actor pi, over latent states h.
 
     Sizes default to SkiMo's maze model (MLPs of 4 x 128 ELU, h of 128 dims). The reward head has
     ``reward_layers`` hidden layers (default 2, SkiMo: 4): the planner calls R and D at every step of every
@@ -73,8 +73,6 @@ class SkillWorldModel(nn.Module):
     :param hidden_dim: units of every hidden layer
     :param n_layers: hidden layers of E, D, Q, pi and p
     :param reward_layers: hidden layers of R
-    :param learned_prior: True: p(z | E_0(s)) is a network (loaded from a skill checkpoint); False: p is N(0, I)
-        squashed
     """
 
     def __init__(
@@ -85,7 +83,6 @@ class SkillWorldModel(nn.Module):
         hidden_dim: int = 128,
         n_layers: int = 4,
         reward_layers: int = 2,
-        learned_prior: bool = True,
     ) -> None:
         super().__init__()
         self.normalizer = Normalizer(obs_dim)
@@ -99,27 +96,19 @@ class SkillWorldModel(nn.Module):
             nn.init.zeros_(head[-1].weight)
             nn.init.zeros_(head[-1].bias)
         self.actor = mlp(state_dim, 2 * latent_dim, hidden_dim, n_layers, FastELU)
-        self.prior_net = self.prior_encoder = None
-        if learned_prior:
-            self.prior_net = mlp(state_dim, 2 * latent_dim, hidden_dim, n_layers, FastELU).requires_grad_(False)
-            self.prior_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
 
     def init_from_skills(self, skills: SkillModel) -> None:
-        """E, D and the normaliser from a SkiMo skill model (fine-tuned from here on), p and E_0 frozen, pi <- p."""
+        """E, D and the normaliser from a SkiMo skill model, and pi <- its prior p(z | h)."""
         if not skills.is_skimo:
             raise UserError(
                 f"SkiMo needs a skimo skill checkpoint (with E and D), got a {skills.config.method} one."
             )
-        if self.prior_net is None or self.prior_encoder is None:
-            raise UserError("This world model has no learned prior; build it with learned_prior=True.")
         self.normalizer.load_state_dict(skills.normalizer.state_dict())
         self.encoder.load_state_dict(skills.encoder.state_dict())
         self.target_encoder.load_state_dict(skills.encoder.state_dict())
         self.dynamics.load_state_dict(skills.dynamics.state_dict())
-        self.prior_encoder.load_state_dict(skills.encoder.state_dict())
-        self.prior_net.load_state_dict(skills.prior_net.state_dict())
         self.actor.load_state_dict(skills.prior_net.state_dict())
 
     @staticmethod
@@ -152,14 +141,6 @@ class SkillWorldModel(nn.Module):
     def pi(self, h: th.Tensor) -> SquashedDiagGaussian:
         """The actor pi(z | h)."""
         return self._squashed_gaussian(self.actor(h))
-
-    def prior(self, obs: th.Tensor) -> SquashedDiagGaussian:
-        """The frozen skill prior p(z | E_0(s)) of raw observations (module docstring), or the squashed N(0, I)
-        without a learned prior."""
-        if self.prior_net is None or self.prior_encoder is None:
-            zeros = obs.new_zeros(*obs.shape[:-1], self.actor[-1].out_features // 2)
-            return SquashedDiagGaussian(zeros, zeros)
-        return self._squashed_gaussian(self.prior_net(self.prior_encoder(self.normalizer(obs))))
 
     def model_parameters(self) -> list[nn.Parameter]:
         """What the model loss trains: E (unless frozen), D, R and the twin Q."""
@@ -231,7 +212,7 @@ class SkiMoPolicy(BasePolicy):
         self.train_encoder = train_encoder
         self.planner_seed = planner_seed
         self.skills: SkillModel | None = None
-        sizes: dict[str, Any] = {"learned_prior": False}
+        sizes: dict[str, Any] = {}
         if self.skill_config is not None:
             c = self.skill_config
             self.skills = SkillModel(c).requires_grad_(False)
@@ -240,7 +221,6 @@ class SkiMoPolicy(BasePolicy):
                 "state_dim": c.state_dim,
                 "hidden_dim": c.hidden_dim,
                 "n_layers": c.n_layers,
-                "learned_prior": True,
             }
         latent_dim = int(np.prod(action_space.shape))
         known = set(inspect.signature(SkillWorldModel).parameters) - {"obs_dim", "latent_dim"}
@@ -320,6 +300,14 @@ class SkiMoPolicy(BasePolicy):
             generator.manual_seed(self.planner_seed)
         skills, plan_means = self.planner.plan(obs, int(self.env_steps), warm_start, explore, generator)
         return skills.cpu().numpy(), plan_means.cpu().numpy()
+
+    def prior(self, obs: th.Tensor) -> SquashedDiagGaussian:
+        """SkiMo's frozen skill prior p(z | E_0(s)) of raw observations, read from the skill model with its
+        pretrained encoder E_0 (module docstring); the squashed N(0, I) without skills."""
+        if self.skills is None:
+            zeros = obs.new_zeros(*obs.shape[:-1], *self.action_space.shape)
+            return SquashedDiagGaussian(zeros, zeros)
+        return self.skills.prior(obs)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         assert isinstance(observation, th.Tensor)

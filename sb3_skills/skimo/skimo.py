@@ -305,7 +305,7 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
         """
         wm = self.policy.world_model
         with th.no_grad():
-            encoded, prior = wm.encode(observations), wm.prior(observations)
+            encoded, prior = wm.encode(observations), self.policy.prior(observations)
         kl = kl_squashed(wm.pi(encoded), prior)  # (B, N)
         q = wm.Q(latents.detach(), wm.pi(latents.detach()).rsample())
         weight = self.rho ** th.arange(mask.shape[1], device=mask.device) * mask
