@@ -53,4 +53,5 @@ def test_evaluate_skills_script_writes_json_and_picture(tmp_path, monkeypatch):
     entry = json.loads((tmp_path / "out" / "skills.json").read_text())["skimo"]
     assert set(entry) >= {"action_mse", "state_error_after_skills", "prior_coverage", "pretrain_steps", "pretrain_minutes", "iterations_per_s"}
     assert 0 < entry["prior_coverage"] <= 1 and entry["pretrain_steps"] == 0
+    assert entry["prior_median_displacement_cells"] > 0 and entry["data_median_displacement_cells"] > 0
     assert (tmp_path / "out" / "prior_rollouts_skimo.png").stat().st_size > 10_000

@@ -75,6 +75,17 @@ def coverage(walls: np.ndarray, trajectories: list[np.ndarray]) -> float:
     return sum(1 for c in visited if not walls[c]) / n_free
 
 
+def median_displacement(trajectories: list[np.ndarray]) -> float:
+    """Median distance in cells between the first and last position of each trajectory (T, >= 2)."""
+    return float(np.median([np.linalg.norm(traj[-1, :2] - traj[0, :2]) for traj in trajectories]))
+
+
+def data_displacement(sampler: WindowSampler, n_steps: int) -> float:
+    """:func:`median_displacement` of the dataset's own first ``n_steps`` env steps, over its validation
+    episodes that are that long: how far the behaviour the skills were learned from goes in that time."""
+    return median_displacement([obs[: n_steps + 1] for obs, _ in sampler.episodes("val") if len(obs) > n_steps])
+
+
 def evaluate_skills(model: SkillModel, sampler: WindowSampler, env_id: str, seed: int = 0) -> tuple[dict[str, Any], list[np.ndarray]]:
     """The benchmarks/skills.json entry of one model and its prior rollouts (for the picture)."""
     model.eval()
@@ -84,6 +95,9 @@ def evaluate_skills(model: SkillModel, sampler: WindowSampler, env_id: str, seed
     rollouts = prior_rollouts(model, env_id, seed=seed)
     walls = gym.make(env_id).unwrapped.walls
     result["prior_coverage"] = coverage(walls, rollouts)
+    # How far the rollouts go against how far the data goes in the same number of env steps
+    result["prior_median_displacement_cells"] = median_displacement(rollouts)
+    result["data_median_displacement_cells"] = data_displacement(sampler, max(len(r) for r in rollouts) - 1)
     for key in ("pretrain_steps", "pretrain_minutes", "iterations_per_s"):
         result[key] = model.metadata.get(key)
     return result, rollouts
