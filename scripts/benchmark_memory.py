@@ -54,7 +54,9 @@ def main() -> None:
 
     skills = load_skills(args.skills)
     env = SkillEnv(gym.make("sb3_skills/PointMaze40-v0"), skills)
-    algo = SkiMo("SkiMoPolicy", env, skills=skills, buffer_size=args.buffer_size, learning_starts=10**9, seed=0)
+    algo = SkiMo(
+        "SkiMoPolicy", env, skills=skills, buffer_size=args.buffer_size, learning_starts=10**9, seed=0
+    )
     algo.learn(args.collect_steps)
     buffer = algo.replay_buffer
     collected = buffer.pos

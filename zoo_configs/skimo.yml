@@ -36,9 +36,15 @@ default: &default
     momentum: 0.1                 # skimo.yaml cem_momentum
     max_std: 2.0                  # DESIGN.md: std clamped to [floor, 2] (TD-MPC)
     min_std: 0.01                 # skimo_maze.yaml min_std: final std floor
-    min_std_start: 0.5            # skimo.yaml max_std: initial std floor
+    min_std_start: 0.05           # ours (skimo.yaml max_std: 0.5): with exploration_noise off the floor only
+                                  # bounds the samples' spread, and 0.5 is wider than the actor's own skills
     horizon_start: 1              # DESIGN.md: horizon grows 1 -> 10
     schedule_steps: 1000000       # skimo_maze.yaml horizon_step and std_step
+    # Ours, not SkiMo's (which are TD-MPC's: false, true, 0): without them the planner climbed the errors of the
+    # untrained R and Q, scoring 0.0 where the actor it replaced scored 0.4 (sb3_skills/skimo/planner.py)
+    init_from_actor: true         # samples start at the actor trajectories' mean and std
+    exploration_noise: false      # explore with the drawn elite only
+    actor_prior_coef: 1.0         # value += 1.0 * sum_t gamma^t log pi(z_t | h_t)
 
 sb3_skills/PointMaze40-v0:
   <<: *default

@@ -36,9 +36,12 @@ default: &default
     momentum: 0.1                 # skimo.yaml cem_momentum
     max_std: 2.0                  # DESIGN.md: std clamped to [floor, 2] (TD-MPC)
     min_std: 0.01                 # skimo_maze.yaml min_std: final std floor
-    min_std_start: 0.5            # skimo.yaml max_std: initial std floor
+    min_std_start: 0.05           # skimo.yml (ours; skimo.yaml max_std: 0.5)
     horizon_start: 1              # DESIGN.md: horizon grows 1 -> 10
     schedule_steps: 1000000       # skimo_maze.yaml horizon_step and std_step
+    init_from_actor: true         # skimo.yml (ours)
+    exploration_noise: false      # skimo.yml (ours)
+    actor_prior_coef: 1.0         # skimo.yml (ours)
 
 sb3_skills/PointMaze40-v0:
   <<: *default

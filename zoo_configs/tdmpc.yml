@@ -43,6 +43,9 @@ default: &default
     min_std_start: 0.5            # tdmpc.yaml max_std
     horizon_start: 1              # TD-MPC's horizon schedule starts at 1
     schedule_steps: 25000         # tdmpc.yaml horizon_step and std_step
+    init_from_actor: false        # TD-MPC: samples start at mean 0, std max_std
+    exploration_noise: true       # TD-MPC: N(0, std^2) on the drawn elite
+    actor_prior_coef: 0.0         # TD-MPC: the value has no log pi term
   # world model: SkiMo's sizes, the defaults (h of 128 dims, 4 x 128 ELU MLPs, R 2 x 128), for cost; tdmpc.yaml:
   # policy_kwargs: "dict(world_model_kwargs=dict(state_dim=50, hidden_dim=512, n_layers=2, reward_layers=2))"
 

@@ -3,13 +3,27 @@
 The planner needs only a world model's ``encode``, ``next``, ``reward``, ``Q`` and ``pi`` (:class:`WorldModel`).
 A decision from an observation s:
 
-1. h_0 = E(s); ``n_policy`` actor trajectories z_t ~ pi(.|h_t), h_{t+1} = D(h_t, z_t);
+1. h_0 = E(s); ``n_policy`` actor trajectories z_t ~ pi(.|h_t), h_{t+1} = D(h_t, z_t); the sampling
+   distribution starts at their per-step mean and std (``init_from_actor``; TD-MPC: mean 0, std ``max_std``);
 2. ``iterations`` times: ``n_samples`` skill sequences z_{0:T} ~ N(mean, std^2) clamped to [-0.999, 0.999];
-   value v = sum_t gamma^t R(h_t, z_t) + gamma^T min_q Q_q(h_T, pi(h_T)); the ``n_elites`` best (actor
-   trajectories included) weighted by w = exp(temperature (v - v_max)); mean <- momentum mean
-   + (1 - momentum) sum w z / sum w, std <- sqrt(sum w (z - mean')^2 / sum w) clamped to [min_std, max_std];
-3. the skill is the first of the mean (deterministic) or of an elite drawn in proportion to w plus
-   N(0, std^2) noise (exploration); the mean, shifted by one skill, warm-starts the next decision.
+   value v = sum_t gamma^t [R(h_t, z_t) + c log pi(z_t|h_t)] + gamma^T min_q Q_q(h_T, pi(h_T)), with
+   c = ``actor_prior_coef`` (TD-MPC and SkiMo: c = 0); the ``n_elites`` best (actor trajectories included)
+   weighted by w = exp(temperature (v - v_max)); mean <- momentum mean + (1 - momentum) sum w z / sum w,
+   std <- sqrt(sum w (z - mean')^2 / sum w) clamped to [min_std, max_std];
+3. the skill is the first of the mean (deterministic) or of an elite drawn in proportion to w, plus
+   N(0, std^2) noise if ``exploration_noise`` (TD-MPC); the mean, shifted by one skill, warm-starts the
+   next decision.
+
+Why the actor enters the plan (measured on the maze, seed 0, 10 deterministic evaluation episodes every 50k
+env steps): right after warm-up R and Q have seen almost no reward, and six CEM iterations climb their errors,
+away from the skills the prior proposes. With TD-MPC's settings the planner scored 0.0 at every evaluation to
+0.35M env steps (the actor it replaced: 0.4 at 50k), and training episodes stopped reaching the goal. Starting
+the samples at the actor alone still scored 0.0 at 50k and 100k; with the log-likelihood term, which makes
+leaving the actor cost as much as the value it buys, the planner scored 0.2, 0.1 and 0.9 at 50k, 100k and 150k.
+As R and Q learn the maze's returns (up to 100) the term weighs less and the plan follows the value. The extra
+exploration noise is off because it undoes the skills: the prior's mean plus N(0, 0.45^2) (the early std
+floor of SkiMo's schedule) travels a median 10.7 cells in 1000 env steps, a sample of the prior 21.4; the
+drawn elite is already a sample.
 
 Everything is batched over envs and candidates; only the horizon and the iterations are Python loops.
 """
@@ -47,7 +61,11 @@ def linear_schedule(start: float, end: float, duration: int, step: int) -> float
 
 @dataclass
 class PlannerConfig:
-    """CEM settings; the defaults are SkiMo's maze values (DESIGN.md), which are TD-MPC's except the schedules.
+    """CEM settings; the defaults are SkiMo's maze values (DESIGN.md), which are TD-MPC's except the schedules,
+    and ours for the last three (``init_from_actor=True``, ``exploration_noise=False``, ``actor_prior_coef=1``),
+    which bring the actor into the plan (module docstring; TD-MPC's are ``False``, ``True`` and ``0``), and for
+    ``min_std_start`` (0.05, SkiMo's 0.5): without exploration noise the floor only bounds the samples' spread,
+    and 0.5 is wider than the actor's own skills.
 
     :param n_samples: Gaussian candidate skill sequences per iteration
     :param n_policy: actor trajectories mixed into the candidates
@@ -63,6 +81,10 @@ class PlannerConfig:
     :param schedule_steps: env steps over which the horizon grows and the std floor falls, linearly
     :param gamma: discount per skill of the value of a candidate
     :param clamp: candidates are clamped to [-clamp, clamp]
+    :param init_from_actor: start the sampling distribution at the actor trajectories' mean and std (else
+        TD-MPC's mean 0 and std ``max_std``); a warm start still replaces the mean of the skills it covers
+    :param exploration_noise: add N(0, std^2) to the drawn elite when exploring (TD-MPC)
+    :param actor_prior_coef: c in the value's c sum_t gamma^t log pi(z_t | h_t): how much leaving the actor costs
     """
 
     n_samples: int = 512
@@ -75,10 +97,13 @@ class PlannerConfig:
     max_std: float = 2.0
     min_std: float = 0.01
     horizon_start: int = 1
-    min_std_start: float = 0.5
+    min_std_start: float = 0.05
     schedule_steps: int = 1_000_000
     gamma: float = 0.99
     clamp: float = 0.999
+    init_from_actor: bool = True
+    exploration_noise: bool = False
+    actor_prior_coef: float = 1.0
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.n_elites < 1:
@@ -136,7 +161,10 @@ class CEMPlanner:
         value = th.zeros(z.shape[:2], device=z.device)
         discount = 1.0
         for t in range(z.shape[2]):
-            value = value + discount * self.model.reward(h, z[:, :, t])
+            step_value = self.model.reward(h, z[:, :, t])
+            if self.config.actor_prior_coef:
+                step_value = step_value + self.config.actor_prior_coef * self.model.pi(h).log_prob(z[:, :, t])
+            value = value + discount * step_value
             h = self.model.next(h, z[:, :, t])
             discount *= gamma
         return value + discount * self.model.Q(h, _sample(self.model.pi(h), generator))
@@ -175,13 +203,19 @@ class CEMPlanner:
         horizon, min_std = c.horizon_at(env_steps), c.min_std_at(env_steps)
         h = self.model.encode(obs)
         batch, device = obs.shape[0], obs.device
-        mean = th.zeros(batch, horizon, self.latent_dim, device=device)
-        if warm_start is not None:  # the previous plan shifted by one skill; its last skill restarts at 0
-            mean[:, :-1] = warm_start[:, 1:horizon]
-        std = th.full_like(mean, c.max_std)
-
         actor_z = self._actor_trajectories(h, horizon, generator)
         actor_value = self._value(h, actor_z, generator)
+        if c.init_from_actor:
+            mean = actor_z.mean(1)
+            std = actor_z.std(1).clamp(min_std, c.max_std)
+        else:
+            mean = th.zeros(batch, horizon, self.latent_dim, device=device)
+            std = th.full_like(mean, c.max_std)
+        if warm_start is not None:  # the previous plan shifted by one skill; zero rows are cold starts
+            warm = warm_start.flatten(1).abs().sum(1) > 0
+            mean[warm, :-1] = warm_start[warm, 1:horizon]
+            if not c.init_from_actor:
+                mean[warm, -1] = 0.0
         for _ in range(c.iterations):
             eps = th.randn(batch, c.n_samples, horizon, self.latent_dim, generator=generator, device=device)
             z = (mean.unsqueeze(1) + std.unsqueeze(1) * eps).clamp(-c.clamp, c.clamp)
@@ -198,7 +232,8 @@ class CEMPlanner:
         if explore:  # an elite in proportion to its weight, plus N(0, std^2) noise (TD-MPC)
             chosen = th.multinomial(weight[:, :, 0, 0], 1, generator=generator).squeeze(1)
             skill = elite_z[th.arange(batch, device=device), chosen, 0]
-            skill = skill + std[:, 0] * th.randn(skill.shape, generator=generator, device=device)
+            if c.exploration_noise:
+                skill = skill + std[:, 0] * th.randn(skill.shape, generator=generator, device=device)
         else:
             skill = mean[:, 0]
         plan = th.zeros(batch, c.horizon, self.latent_dim, device=device)
