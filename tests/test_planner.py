@@ -97,6 +97,8 @@ def test_schedules_in_env_steps():
         PlannerConfig(n_samples=10, n_policy=0, n_elites=11)
     with pytest.raises(UserError, match="at least one iteration"):
         PlannerConfig(iterations=0)
+    with pytest.raises(UserError, match="n_policy must be at least 2"):
+        PlannerConfig(n_policy=1, init_from_actor=True)
     with pytest.raises(UserError, match=r"Unknown planner settings \['samples'\]"):
         PlannerConfig.from_kwargs({"samples": 3})
 

@@ -112,6 +112,11 @@ class PlannerConfig:
             raise UserError(
                 f"The planner's n_elites ({self.n_elites}) exceeds its {self.n_samples + self.n_policy} candidates."
             )
+        if self.init_from_actor and self.n_policy < 2:
+            raise UserError(
+                f"init_from_actor takes the std of the actor trajectories, so n_policy must be at least 2, got "
+                f"{self.n_policy}."
+            )
         if not 1 <= self.horizon_start <= self.horizon:
             raise UserError(
                 f"The planner's horizon_start must be in [1, horizon={self.horizon}], got {self.horizon_start}."
@@ -155,7 +160,8 @@ class CEMPlanner:
         self.config = config or PlannerConfig()
 
     def _value(self, h: th.Tensor, z: th.Tensor, generator: th.Generator | None) -> th.Tensor:
-        """v = sum_t gamma^t R(h_t, z_t) + gamma^T min_q Q_q(h_T, pi(h_T)) for h (B, hdim), z (B, C, T, zdim)."""
+        """v = sum_t gamma^t [R(h_t, z_t) + c log pi(z_t|h_t)] + gamma^T min_q Q_q(h_T, pi(h_T)) for h (B, hdim),
+        z (B, C, T, zdim), with c = ``actor_prior_coef``."""
         gamma = self.config.gamma
         h = h.unsqueeze(1).expand(-1, z.shape[1], -1)
         value = th.zeros(z.shape[:2], device=z.device)
@@ -194,7 +200,8 @@ class CEMPlanner:
         :param env_steps: env steps so far, for the horizon and std-floor schedules
         :param warm_start: the means (B, horizon, zdim) returned by the previous decision, or None for a cold
             start; zero rows are cold starts (what an episode start sets)
-        :param explore: draw an elite and add std noise (training) instead of returning the mean's first skill
+        :param explore: draw an elite, plus std noise if ``exploration_noise`` (training), instead of returning
+            the mean's first skill
         :param generator: the source of all sampling noise (None: torch's global generator)
         :return: skills (B, zdim) in [-1, 1], and the final means (B, horizon, zdim) to warm-start the next
             decision (padded with zeros beyond the current planning horizon)
@@ -211,11 +218,9 @@ class CEMPlanner:
         else:
             mean = th.zeros(batch, horizon, self.latent_dim, device=device)
             std = th.full_like(mean, c.max_std)
-        if warm_start is not None:  # the previous plan shifted by one skill; zero rows are cold starts
+        if warm_start is not None:  # the previous plan shifted by one skill (zero rows are cold starts)
             warm = warm_start.flatten(1).abs().sum(1) > 0
             mean[warm, :-1] = warm_start[warm, 1:horizon]
-            if not c.init_from_actor:
-                mean[warm, -1] = 0.0
         for _ in range(c.iterations):
             eps = th.randn(batch, c.n_samples, horizon, self.latent_dim, generator=generator, device=device)
             z = (mean.unsqueeze(1) + std.unsqueeze(1) * eps).clamp(-c.clamp, c.clamp)
@@ -229,7 +234,7 @@ class CEMPlanner:
             std = (weight * (elite_z - new_mean.unsqueeze(1)).pow(2)).sum(1).sqrt().clamp(min_std, c.max_std)
             mean = c.momentum * mean + (1 - c.momentum) * new_mean
 
-        if explore:  # an elite in proportion to its weight, plus N(0, std^2) noise (TD-MPC)
+        if explore:  # an elite in proportion to its weight (TD-MPC adds N(0, std^2) noise)
             chosen = th.multinomial(weight[:, :, 0, 0], 1, generator=generator).squeeze(1)
             skill = elite_z[th.arange(batch, device=device), chosen, 0]
             if c.exploration_noise:
