@@ -158,9 +158,8 @@ def test_with_uninformative_values_the_actor_initialised_planner_acts_like_the_a
         explored(init_from_actor=True),
     )
     penalised = explored(init_from_actor=True, exploration_noise=False, actor_prior_coef=1.0)
-    assert (
-        abs(tdmpc.mean() - actor.mean()) > 0.3
-    )  # TD-MPC's N(0, 2^2) start: noise centred far from the actor
+    # TD-MPC's N(0, 2^2) start: noise centred far from the actor
+    assert abs(tdmpc.mean() - actor.mean()) > 0.3
     assert guided.mean().item() == pytest.approx(actor.mean().item(), abs=0.05)
     assert guided.std().item() == pytest.approx(actor.std().item(), rel=0.15)
     assert noisy.std() > 1.1 * guided.std()  # TD-MPC's extra N(0, std^2) on top of the drawn elite
