@@ -7,7 +7,7 @@
 The section sits between the lines `<!-- results:start -->` and `<!-- results:end -->` of README.md. It
 reads benchmarks/maze_success.json (scripts/aggregate.py), env_throughput.json (benchmark_env.py),
 planner.json (benchmark_planner.py), skills.json (evaluate_skills.py), and the optional memory.json
-(``peak_rss_mib``) and end_to_end.json (``minutes``); whatever is missing is left out of the section.
+(benchmark_memory.py) and end_to_end.json (benchmark_end_to_end.py); whatever is missing is left out.
 """
 
 from __future__ import annotations
@@ -185,8 +185,20 @@ def speed_lines(bench: Path) -> list[str]:
             f"- peak memory (RSS) of a SkiMo run with a full replay buffer: {memory['peak_rss_mib']:.0f} MiB"
         )
     end_to_end = _load(bench, "end_to_end.json") or {}
-    if "minutes" in end_to_end:
-        lines.append(f"- from a fresh install to a trained SkiMo agent: {end_to_end['minutes']:.0f} min")
+    if end_to_end.get("minutes") is not None:
+        lines.append(
+            f"- from a fresh install to a trained SkiMo agent (its first evaluation with success >= "
+            f"{end_to_end['success_threshold']:g}): {end_to_end['minutes']:.0f} min (install "
+            f"{end_to_end['install_minutes']:.0f} min, then {end_to_end['train_minutes']:.0f} min of the main job "
+            f"to {end_to_end['trained_at_env_steps'] / 1e3:.0f}k env steps; `benchmarks/end_to_end.json`)"
+        )
+    elif end_to_end:
+        last = end_to_end["evaluations"][-1] if end_to_end["evaluations"] else {"env_steps": 0}
+        lines.append(
+            f"- from a fresh install to a trained SkiMo agent: not reached; no evaluation up to "
+            f"{last['env_steps'] / 1e3:.0f}k env steps had success >= {end_to_end['success_threshold']:g} "
+            f"(`benchmarks/end_to_end.json`)"
+        )
     return lines
 
 

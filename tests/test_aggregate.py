@@ -209,8 +209,16 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
     (bench / "planner.json").write_text(
         json.dumps({"ms_per_decision": 117.94, "train_env_steps_per_s": 77.5})
     )
+    end_to_end = {"minutes": 83.4, "install_minutes": 2.1, "train_minutes": 81.3, "trained_at_env_steps": 150_000,
+                  "success_threshold": 0.7, "evaluations": [{"env_steps": 150_000, "success_rate": 0.9}]}  # fmt: skip
+    (bench / "end_to_end.json").write_text(json.dumps(end_to_end))
     readme_results = _readme_results()
     section = readme_results.render(bench)
+    assert "trained SkiMo agent (its first evaluation with success >= 0.7): 83 min (install 2 min" in section
+    assert "81 min of the main job to 150k env steps" in section
+    end_to_end.update(minutes=None, train_minutes=None, trained_at_env_steps=None)
+    (bench / "end_to_end.json").write_text(json.dumps(end_to_end))
+    assert "not reached; no evaluation up to 150k env steps had success >= 0.7" in readme_results.render(bench)
     assert (
         "| SkiMo | **0.20** [0.20, 0.20], 5 seeds | **0.60** [0.60, 0.60], 5 seeds (paper: 0.57) |" in section
     )
