@@ -34,6 +34,7 @@ import yaml
 from sb3_skills.common.callbacks import RESUME_FILE
 from sb3_skills.common.cli import run_main
 from sb3_skills.common.errors import UserError
+from sb3_skills.common.experiment import DEFAULT_ENV, env_name
 from sb3_skills.common.machine import machine_description
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,17 +63,24 @@ def install(workdir: Path) -> tuple[Path, float]:
     return python, time.perf_counter() - start
 
 
-def new_run_folder(before: set[Path], algo_folder: Path, process: subprocess.Popen) -> Path:
+def run_folders(algo_folder: Path) -> set[Path]:
+    """The run folders train.py made under ``algo_folder`` (``<ENV>_<N>``; not the grid's seed logs beside them)."""
+    return {p for p in algo_folder.glob(f"{env_name(DEFAULT_ENV)}_*") if p.is_dir()}
+
+
+def wait_for_run_folder(
+    before: set[Path], algo_folder: Path, process: subprocess.Popen, poll_s: float = 2.0
+) -> Path:
     """The run folder train.py makes under ``algo_folder`` (the one that was not there before)."""
     while True:
-        made = sorted(set(algo_folder.glob("*_[0-9]*")) - before)
+        made = sorted(run_folders(algo_folder) - before)
         if made:
             return made[0]
         if process.poll() is not None:
             raise UserError(
                 f"scripts/train.py exited with code {process.returncode} before making its run folder."
             )
-        time.sleep(2)
+        time.sleep(poll_s)
 
 
 def main() -> None:
@@ -100,7 +108,7 @@ def main() -> None:
 
         algo_folder = log_folder / "skimo"
         algo_folder.mkdir(parents=True, exist_ok=True)
-        before = set(algo_folder.glob("*_[0-9]*"))
+        before = run_folders(algo_folder)
         command = [
             "scripts/train.py",
             "--algo",
@@ -119,7 +127,7 @@ def main() -> None:
             log.flush()
             process = subprocess.Popen([str(python), *command], cwd=python.parents[2], stdout=log, stderr=log)
             try:
-                run = new_run_folder(before, algo_folder, process)
+                run = wait_for_run_folder(before, algo_folder, process)
                 evaluations, trained_at = watch(run, process, args.success, args.max_env_steps, train_start)
             finally:
                 if process.poll() is None:

@@ -76,3 +76,19 @@ def test_an_agent_never_good_enough_is_given_up_at_the_budget(tmp_path):
 def test_a_crashed_training_run_is_one_sentence(tmp_path):
     with pytest.raises(UserError, match="exited with code 3"):
         _watch(tmp_path, "0.1", exit_code=3)
+
+
+def test_the_new_run_folder_is_the_runs_not_the_grid_log_written_beside_it(tmp_path):
+    script = _script()
+    algo_folder = tmp_path / "skimo"
+    (algo_folder / "sb3_skills-PointMaze40-v0_1").mkdir(parents=True)
+    before = script.run_folders(algo_folder)
+    (algo_folder / "seed_2.log").write_text("# header\n")  # the script opens it before train.py starts
+    made_later = algo_folder / "sb3_skills-PointMaze40-v0_2"
+    code = f"import os, time; time.sleep(0.5); os.mkdir({str(made_later)!r}); time.sleep(60)"
+    process = subprocess.Popen([sys.executable, "-c", code])  # train.py makes its folder after starting
+    try:
+        assert script.wait_for_run_folder(before, algo_folder, process, poll_s=0.1) == made_later
+    finally:
+        process.kill()
+        process.wait()
