@@ -20,8 +20,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -35,11 +35,11 @@ from sb3_skills.common.callbacks import RESUME_FILE
 from sb3_skills.common.cli import run_main
 from sb3_skills.common.errors import UserError
 from sb3_skills.common.experiment import DEFAULT_ENV, env_name
+from sb3_skills.common.grid import GridConfig, Job, new_run_command
 from sb3_skills.common.machine import machine_description
 
 REPO = Path(__file__).resolve().parents[1]
 TORCH_CPU = "torch==2.13.0"  # what .ci/run installs first
-EVAL_FLAGS = ["--eval-freq", "50000", "--eval-episodes", "10", "--save-freq", "50000"]
 
 
 def install(workdir: Path) -> tuple[Path, float]:
@@ -109,29 +109,20 @@ def main() -> None:
         algo_folder = log_folder / "skimo"
         algo_folder.mkdir(parents=True, exist_ok=True)
         before = run_folders(algo_folder)
-        command = [
-            "scripts/train.py",
-            "--algo",
-            "skimo",
-            "--seed",
-            str(args.seed),
-            *EVAL_FLAGS,
-            "-f",
-            str(log_folder),
-        ]
+        # the grid's own command for a new run (its evaluation and checkpoint flags), in the fresh venv
+        grid = GridConfig(("skimo",), (args.seed,), log_folder, DEFAULT_ENV, Path("scripts/train.py"))
+        command = [str(python), *new_run_command(grid, "skimo", args.seed)[1:]]
         train_start = time.time()
-        with open(algo_folder / f"seed_{args.seed}.log", "a") as log:
-            log.write(
-                f"# {time.strftime('%Y-%m-%d %H:%M:%S')} scripts/benchmark_end_to_end.py: {' '.join(command)}\n"
-            )
+        with open(Job("skimo", args.seed, "new").log_path(log_folder), "a") as log:
+            log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(command)}\n")
             log.flush()
-            process = subprocess.Popen([str(python), *command], cwd=python.parents[2], stdout=log, stderr=log)
+            process = subprocess.Popen(command, cwd=python.parents[2], stdout=log, stderr=log)
             try:
                 run = wait_for_run_folder(before, algo_folder, process)
                 evaluations, trained_at = watch(run, process, args.success, args.max_env_steps, train_start)
             finally:
-                if process.poll() is None:
-                    process.send_signal(signal.SIGINT)
+                if process.poll() is None:  # as the grid stops its runs: each keeps its last checkpoint
+                    process.terminate()
                     process.wait()
 
     result = {
@@ -143,7 +134,7 @@ def main() -> None:
         "evaluations": evaluations,
         "run_folder": os.path.relpath(run, REPO),
         "command": "python scripts/benchmark_end_to_end.py " + " ".join(sys.argv[1:]),
-        "train_command": "python " + " ".join(command),
+        "train_command": shlex.join(["python", *command[1:]]),
         "total_wall_minutes": round((time.time() - start) / 60, 1),
         "machine": machine_description(),
     }
