@@ -7,6 +7,7 @@
 Runs go to LOG_FOLDER/ALGO/ENV_N/ (zoo layout), their output to LOG_FOLDER/ALGO/seed_S.log. The grid is
 resumable: run the same command again and a finished run is skipped, an interrupted one continues from its
 last checkpoint (--save-freq), and one killed before its first checkpoint starts again in a fresh folder.
+A larger -n than a run's own extends it from its final checkpoint (a 1M grid, then the same grid at 2M).
 Several grids (say, different seed counts per algorithm) can share one log folder, one after the other.
 Exits non-zero when a run failed; the others run on. Then: scripts/aggregate.py, scripts/plot.py and
 scripts/readme_results.py.

@@ -3,6 +3,8 @@
     python scripts/train.py --algo spirl                       # shipped SPiRL skills, zoo_configs/spirl.yml
     python scripts/train.py --algo sac -n 200000 --seed 1 -P
     python scripts/train.py --algo skill_sac -params batch_size:256 "policy_kwargs:dict(net_arch=[64, 64])"
+    python scripts/train.py --resume logs/spirl/sb3_skills-PointMaze40-v0_1          # a killed run, continued
+    python scripts/train.py --resume logs/spirl/sb3_skills-PointMaze40-v0_1 -n 2000000  # extended to 2M
 
 Writes LOG_FOLDER/ALGO/ENV_N/ (see sb3_skills.common.experiment).
 """

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import runpy
 import sys
@@ -39,7 +40,8 @@ def grid_config(log_folder: Path, seeds=(0, 1, 2, 3), algos=("sac",), **kwargs) 
 def make_run(log_folder: Path, algo: str, seed: int, status: str, n_timesteps: int = 1000) -> Path:
     """A run folder as train.py leaves it: ``done`` (final model), ``checkpoint`` (resume.yml) or ``dead``."""
     folder = new_run_folder(log_folder, algo, MAZE)
-    (folder / "config.yml").write_text(yaml.safe_dump({"algo": algo, "env": MAZE, "seed": seed}))
+    config = {"algo": algo, "env": MAZE, "seed": seed, "n_timesteps": n_timesteps}
+    (folder / "config.yml").write_text(yaml.safe_dump(config))
     args = {
         "n_timesteps": n_timesteps,
         "eval_freq": 50_000,
@@ -183,6 +185,27 @@ def test_resuming_an_interrupted_grid(interrupted_grid):
     assert summary(jobs) == (["4/4 runs done, 0 failed, 0 interrupted"], True)
 
 
+def test_a_larger_budget_extends_the_runs_of_a_smaller_one(tmp_path):
+    logs = tmp_path / "logs"
+    done = make_run(logs, "sac", 0, "done", n_timesteps=500)
+    checkpoint = make_run(logs, "sac", 1, "checkpoint", n_timesteps=500)
+    make_run(logs, "sac", 2, "done", n_timesteps=1000)
+    make_run(logs, "sac", 3, "done", n_timesteps=2000)  # beyond the grid's budget: kept as it is
+    jobs = plan_grid(grid_config(logs))
+    assert [job.action for job in jobs] == ["extend", "resume", "skip", "skip"]
+    assert jobs[0].command[2:4] == ["--resume", str(done)] and jobs[0].command[-2:] == ["-n", "1000"]
+    assert jobs[1].command[2:4] == ["--resume", str(checkpoint)] and jobs[1].command[-2:] == ["-n", "1000"]
+    assert "extend" in jobs[0].note and "to 1000 instead of 500" in jobs[1].note
+    assert "kept as it is" not in jobs[0].note + jobs[1].note and "kept as it is" in jobs[3].note
+    # without -n every run keeps its own budget, and a done one is done
+    unbudgeted = plan_grid(dataclasses.replace(grid_config(logs), n_timesteps=None))
+    assert [job.action for job in unbudgeted] == ["skip", "resume", "skip", "skip"]
+    assert "-n" not in unbudgeted[1].command
+    _, jobs, out = run_grid(grid_config(logs), launched=(launched := []))
+    assert [job.result for job in jobs] == ["done"] * 4 and len(launched) == 2
+    assert "0 done already" not in out and "1 to resume, 1 to extend" in out
+
+
 def test_a_failed_run_is_reported_and_the_others_go_on(tmp_path):
     config = grid_config(tmp_path / "logs", seeds=(0, 1, 2))
     _, jobs, out = run_grid(config, jobs=1, outcomes={("sac", 1): "fail"})
@@ -267,3 +290,10 @@ def test_a_real_grid_resumes_a_run_through_train_py(tmp_path, monkeypatch, capsy
     assert len((folder / "command.txt").read_text().splitlines()) == 2  # the first command and the resume
     log = (logs / "sac" / "seed_0.log").read_text()
     assert log.count("\n=== ") == 2 and "--resume" in log and "Saved the final model" in log
+    # the same grid with a larger budget extends the finished run in its folder
+    argv[argv.index("-n") + 1] = "300"
+    assert benchmark_main(argv, monkeypatch) == 0
+    assert "sac seed 0: extend" in capsys.readouterr().out
+    assert yaml.safe_load((folder / "config.yml").read_text())["n_timesteps"] == 300
+    assert "after 300 env steps" in (logs / "sac" / "seed_0.log").read_text()
+    assert not (logs / "sac" / f"{RUN}_2").exists()

@@ -222,10 +222,53 @@ def test_a_killed_run_resumes_to_where_it_would_have_ended(tmp_path, algo):
 
 def test_resume_refuses_other_flags_and_finished_runs(tmp_path):
     run_dir = _train(tmp_path, "spirl", tmp_path / "logs", 200, "--save-freq", "100", "--eval-freq", "-1")
-    with pytest.raises(UserError, match=r"--resume continues a run with its own flags, so drop --n-timesteps, --seed\."):
+    with pytest.raises(UserError, match=r"--resume continues a run with its own flags, so drop --seed\."):
         train(train_parser().parse_args(["--resume", str(run_dir), "-n", "500", "--seed", "3"]))
-    with pytest.raises(UserError, match=f"has finished \\(it has {RUN}.zip\\)"):
+    with pytest.raises(UserError, match=f"has finished \\(it has {RUN}.zip\\); extend it with --resume"):
         train(train_parser().parse_args(["--resume", str(run_dir)]))
+    with pytest.raises(UserError, match=r"-n 100 is below the budget of the run .* \(200 env steps\)"):
+        train(train_parser().parse_args(["--resume", str(run_dir), "-n", "100"]))
+    # a run whose last checkpoint is before its end (as saved before checkpoints were taken at the end)
+    state = yaml.safe_load((run_dir / "resume.yml").read_text())
+    assert state["env_steps"] == 200  # the end of training is always checkpointed
+    earlier = {**state, "env_steps": 100, "model": "rl_model_100_steps.zip"}
+    (run_dir / "resume.yml").write_text(yaml.safe_dump(earlier))
+    with pytest.raises(UserError, match=r"cannot be extended: its last checkpoint, of 100 env steps, is"):
+        train(train_parser().parse_args(["--resume", str(run_dir), "-n", "400"]))
+    assert (run_dir / f"{RUN}.zip").is_file()  # refused before anything changed
+
+
+def test_the_end_of_training_is_a_checkpoint(tmp_path):
+    run_dir = _train(tmp_path, "spirl", tmp_path / "logs", 250, "--save-freq", "200", "--eval-freq", "-1")
+    assert sorted(p.name for p in run_dir.glob("rl_model_*_steps.zip")) == [
+        "rl_model_200_steps.zip",
+        "rl_model_250_steps.zip",
+    ]
+    assert yaml.safe_load((run_dir / "resume.yml").read_text())["env_steps"] == 250
+
+
+@pytest.mark.parametrize("algo", ["spirl", "skimo"])
+def test_extending_a_finished_run_is_the_longer_run(tmp_path, algo):
+    """A run of 400 env steps extended to 800 with --resume -n ends as a run of 800 does."""
+    flags = ["--env", "tests/ShortMaze-v0", "--save-freq", "200", "--eval-freq", "400"]
+    run_dir = _train(tmp_path, algo, tmp_path / "extended", 400, *flags)
+    extend = ["--resume", str(run_dir), "-n", "800", "--verbose", "0"]
+    assert train(train_parser().parse_args(extend)) == run_dir
+    reference = _train(tmp_path, algo, tmp_path / "whole", 800, *flags)
+    configs, updates = [], []
+    for folder in (run_dir, reference):
+        configs.append(yaml.safe_load((folder / "config.yml").read_text()))
+        assert yaml.safe_load((folder / "args.yml").read_text())["n_timesteps"] == 800
+        model = ALGOS[algo].algo_class.load(folder / f"{SHORT}.zip", device="cpu")
+        assert model.num_timesteps == 800
+        updates.append(model._n_updates)
+        assert load_from_pkl(folder / "rl_model_replay_buffer_800_steps.pkl").size() == 80
+        assert list(np.load(folder / "evaluations.npz")["timesteps"]) == [400, 800]
+    assert configs[0] == configs[1] and configs[0]["n_timesteps"] == 800
+    assert updates[0] == updates[1] > 0
+    assert (run_dir / "progress_from_400.csv").is_file()
+    with pytest.raises(UserError, match="has finished"):  # now at its new budget
+        train(train_parser().parse_args(["--resume", str(run_dir), "-n", "800"]))
 
 
 # --- non-finite values --------------------------------------------------------------------------------------

@@ -73,6 +73,7 @@ class EnvStepCheckpointCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._next_save = (self.model.num_timesteps // self.save_freq + 1) * self.save_freq
+        self._saved_at = self.model.num_timesteps  # a resumed run starts at its checkpoint
 
     # Between rollouts, not in _on_step: there the newest transition is not yet in the replay buffer, and the
     # updates of the rollout are still to come, so a run resumed from there would lose both.
@@ -84,11 +85,14 @@ class EnvStepCheckpointCallback(BaseCallback):
     def _on_step(self) -> bool:
         return True
 
+    # Always, not only on a multiple of save_freq: the last checkpoint is then the final model, which is what
+    # lets `train.py --resume RUN -n N` extend a finished run without losing a step
     def _on_training_end(self) -> None:
-        self._on_rollout_start()
+        if self.num_timesteps > self._saved_at:
+            self.save()
 
     def save(self) -> None:
-        steps = self.num_timesteps
+        steps = self._saved_at = self.num_timesteps
         model_path = self.save_path / f"{self.name_prefix}_{steps}_steps.zip"
         state: dict[str, Any] = {"env_steps": steps, "model": model_path.name, "replay_buffer": None}
         if isinstance(self.model, OffPolicyAlgorithm) and self.model.replay_buffer is not None:

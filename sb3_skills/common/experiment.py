@@ -386,7 +386,8 @@ def train_parser() -> argparse.ArgumentParser:
         "--resume",
         default=None,
         metavar="RUN_FOLDER",
-        help="continue a killed run from its last --save-freq checkpoint, with its own flags and counters",
+        help="continue a killed run from its last --save-freq checkpoint, with its own flags and counters; "
+        "with -n N, extend it (a finished one too) to N env steps",
     )
     parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto)")
     parser.add_argument(
@@ -445,12 +446,16 @@ RUNTIME_FLAGS = ("device", "num_threads", "progress", "verbose")
 
 
 def resumed_args(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[str, Any]]:
-    """The saved flags of the run ``args.resume``, with this command's runtime flags, and its resume state."""
+    """The saved flags of the run ``args.resume``, with this command's runtime flags, and its resume state.
+
+    ``-n N`` beyond the run's budget extends it (a finished run too, from its final checkpoint): the run's
+    config.yml and args.yml then say N, and a finished run's final model is removed, to be written at N.
+    """
     run_dir = Path(args.resume)
     if not (run_dir / "config.yml").is_file() or not (run_dir / "args.yml").is_file():
         raise UserError(f"{run_dir} is not a run folder (it has no config.yml and args.yml).")
     defaults = vars(train_parser().parse_args([]))
-    own = [k for k in vars(args) if k not in (*RUNTIME_FLAGS, "resume")]
+    own = [k for k in vars(args) if k not in (*RUNTIME_FLAGS, "resume", "n_timesteps")]
     given = sorted(k for k in own if getattr(args, k) != defaults[k])
     if given:
         flags = ", ".join("--" + k.replace("_", "-") for k in given)
@@ -461,14 +466,23 @@ def resumed_args(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[str
         saved = yaml.safe_load((run_dir / "args.yml").read_text())
         state = yaml.safe_load(resume_file.read_text()) if resume_file.is_file() else None
         final = run_dir / f"{env_name(config['env'])}.zip"
-    except (yaml.YAMLError, KeyError, TypeError) as err:
+        budget = int(config.get("n_timesteps") or saved["n_timesteps"])
+    except (yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError) as err:
         reason = " ".join(str(err).split())
         raise UserError(
             f"The run folder {run_dir} has an unreadable config.yml, args.yml or {RESUME_FILE} ({reason})."
         ) from None
-    if final.is_file():
+    extend_to = args.n_timesteps
+    if extend_to is not None and extend_to < budget:
         raise UserError(
-            f"The run {run_dir} has finished (it has {final.name}); start a new one with -i {final}."
+            f"-n {extend_to} is below the budget of the run {run_dir} ({budget} env steps); with --resume, "
+            f"-n can only extend a run."
+        )
+    extending = extend_to is not None and extend_to > budget
+    if final.is_file() and not extending:
+        raise UserError(
+            f"The run {run_dir} has finished (it has {final.name}); extend it with --resume {run_dir} -n N "
+            f"(N > {budget}), or start a new one with -i {final}."
         )
     if state is None:
         raise UserError(
@@ -478,8 +492,20 @@ def resumed_args(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[str
     for key in ("model", "replay_buffer"):
         if state.get(key) is not None and not (run_dir / state[key]).is_file():
             raise UserError(f"The checkpoint file {run_dir / state[key]} named by {resume_file} is missing.")
+    if final.is_file() and state["env_steps"] < budget:
+        raise UserError(
+            f"The run {run_dir} cannot be extended: its last checkpoint, of {state['env_steps']} env steps, "
+            f"is before its end at {budget}, so the steps between would be lost; start a new run with "
+            f"-i {final}."
+        )
+    if extending:
+        # in this order, so that a kill in between leaves a run that resumes to the old or the new budget
+        final.unlink(missing_ok=True)
+        write_yaml(run_dir / "config.yml", {**config, "n_timesteps": extend_to})
+        write_yaml(run_dir / "args.yml", {**saved, "n_timesteps": extend_to})
+        budget = extend_to
     flags = {**defaults, **saved, **{k: getattr(args, k) for k in RUNTIME_FLAGS}}
-    flags.update(resume=str(run_dir), seed=config["seed"])
+    flags.update(resume=str(run_dir), seed=config["seed"], n_timesteps=budget)
     return argparse.Namespace(**flags), state
 
 
@@ -630,7 +656,7 @@ def _prepare_run(
         earlier = (run_dir / "command.txt").read_bytes()
         atomic_write_bytes(run_dir / "command.txt", earlier + command.encode())
     if args.verbose:
-        resumed = "" if state is None else f", resumed at {model.num_timesteps} env steps"
+        resumed = "" if state is None else f", resumed at {model.num_timesteps} of {args.n_timesteps} env steps"
         print(f"Log path: {run_dir}{resumed}")
 
     # SB3's own bar (progress_bar=True) advances per env.step, i.e. per skill; this one per env step

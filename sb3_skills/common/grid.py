@@ -4,7 +4,8 @@ Every run is ``scripts/train.py`` in its own process, so a grid run is exactly a
 hand, in the zoo-style folder ``LOG_FOLDER/ALGO/ENV_N/``. A run is found again by its ``config.yml`` (algo,
 env, seed), so the grid needs no bookkeeping of its own to be resumed:
 
-- a run with its final model ``<ENV>.zip`` is done and skipped;
+- a run with its final model ``<ENV>.zip`` is done and skipped, unless the grid's budget (``-n``) is larger
+  than the run's: then ``--resume -n`` extends it from its final checkpoint;
 - a run with a checkpoint (:data:`~sb3_skills.common.callbacks.RESUME_FILE`) continues with ``--resume``;
 - a run that died before its first checkpoint starts again in a fresh folder; the old folder is kept, marked
   with :data:`ABANDONED_FILE`, and from then on ignored by the grid and by the aggregation.
@@ -63,6 +64,7 @@ class RunFolder:
     status: str
     env_steps: int
     args: dict[str, Any] = field(default_factory=dict, compare=False)
+    n_timesteps: int | None = None  # the run's budget (config.yml)
 
 
 def _read_yaml(path: Path) -> Any:
@@ -94,6 +96,8 @@ def read_run_folder(path: Path) -> RunFolder | None:
                 steps = int(data["timesteps"].max(initial=0))
         except (OSError, ValueError, KeyError):
             steps = 0
+    args = args if isinstance(args, dict) else {}
+    budget = config.get("n_timesteps", args.get("n_timesteps"))
     return RunFolder(
         path=path,
         algo=str(config["algo"]),
@@ -101,7 +105,8 @@ def read_run_folder(path: Path) -> RunFolder | None:
         env=str(config["env"]),
         status=status,
         env_steps=max(steps, 0),
-        args=args if isinstance(args, dict) else {},
+        args=args,
+        n_timesteps=int(budget) if isinstance(budget, (int, float)) else None,
     )
 
 
@@ -189,7 +194,7 @@ class Job:
 
     algo: str
     seed: int
-    action: str  # "skip" | "resume" | "restart" | "new"
+    action: str  # "skip" | "resume" | "extend" | "restart" | "new"
     folder: RunFolder | None = None
     note: str = ""
     command: list[str] = field(default_factory=list)
@@ -230,8 +235,16 @@ def resume_command(config: GridConfig, folder: Path) -> list[str]:
     ]  # fmt: skip
 
 
+def _extends(config: GridConfig, run: RunFolder) -> bool:
+    """Whether the grid's budget is beyond the run's, so that the run is to be continued up to it."""
+    if config.n_timesteps is None or run.n_timesteps is None:
+        return False
+    return run.n_timesteps < config.n_timesteps
+
+
 def _differences(config: GridConfig, run: RunFolder) -> list[str]:
-    """The flags of ``config`` that ``run`` was started with differently (from its args.yml)."""
+    """The flags of ``config`` that ``run`` was started with differently (from its args.yml); a smaller
+    budget is none, the grid extends it."""
     wanted = {
         "n_timesteps": config.n_timesteps,
         "eval_freq": config.eval_freq,
@@ -244,7 +257,7 @@ def _differences(config: GridConfig, run: RunFolder) -> list[str]:
     return [
         f"{key} {run.args.get(key)!r} (not {wanted[key]!r})"
         for key in COMPARED_FLAGS
-        if run.args.get(key) != wanted[key]
+        if run.args.get(key) != wanted[key] and not (key == "n_timesteps" and _extends(config, run))
     ]
 
 
@@ -258,13 +271,21 @@ def plan_grid(config: GridConfig) -> list[Job]:
             run = best_run(found)
             if run is None:
                 job = Job(algo, seed, "new", command=new_run_command(config, algo, seed))
-            elif run.status == "done":
+            elif run.status == "done" and not _extends(config, run):
                 job = Job(algo, seed, "skip", run, note=f"done in {run.path}")
-            elif run.status == "checkpoint":
+            elif run.status == "done":
                 job = Job(
-                    algo, seed, "resume", run, note=f"resume {run.path} from {run.env_steps} env steps",
-                    command=resume_command(config, run.path),
+                    algo, seed, "extend", run,
+                    note=f"extend {run.path} from {run.env_steps} to {config.n_timesteps} env steps",
+                    command=[*resume_command(config, run.path), "-n", str(config.n_timesteps)],
                 )  # fmt: skip
+            elif run.status == "checkpoint":
+                note = f"resume {run.path} from {run.env_steps} env steps"
+                command = resume_command(config, run.path)
+                if _extends(config, run):
+                    note += f", to {config.n_timesteps} instead of {run.n_timesteps}"
+                    command += ["-n", str(config.n_timesteps)]
+                job = Job(algo, seed, "resume", run, note=note, command=command)
             else:
                 job = Job(
                     algo, seed, "restart", run,
@@ -428,7 +449,8 @@ class Grid:
         actions = [job.action for job in to_run]
         self.say(
             f"{len(self.plan)} runs: {len(self.plan) - len(to_run)} done already, "
-            f"{actions.count('resume')} to resume, {actions.count('restart')} to restart, "
+            f"{actions.count('resume')} to resume, {actions.count('extend')} to extend, "
+            f"{actions.count('restart')} to restart, "
             f"{actions.count('new')} new; up to {self.jobs} at a time"
         )
         if not to_run:
