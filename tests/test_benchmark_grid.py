@@ -191,16 +191,20 @@ def test_a_larger_budget_extends_the_runs_of_a_smaller_one(tmp_path):
     checkpoint = make_run(logs, "sac", 1, "checkpoint", n_timesteps=500)
     make_run(logs, "sac", 2, "done", n_timesteps=1000)
     make_run(logs, "sac", 3, "done", n_timesteps=2000)  # beyond the grid's budget: kept as it is
-    jobs = plan_grid(grid_config(logs))
-    assert [job.action for job in jobs] == ["extend", "resume", "skip", "skip"]
+    make_run(logs, "sac", 4, "done", n_timesteps=800)  # its last checkpoint, at 500, is before its end
+    (make_run(logs, "sac", 5, "done", n_timesteps=500) / RESUME_FILE).unlink()  # ran without --save-freq
+    jobs = plan_grid(grid_config(logs, seeds=range(6)))
+    assert [job.action for job in jobs] == ["extend", "resume", "skip", "skip", "skip", "skip"]
+    for job in jobs[4:]:
+        assert "no checkpoint at its end to extend from" in job.note and "n_timesteps" in job.note
     assert jobs[0].command[2:4] == ["--resume", str(done)] and jobs[0].command[-2:] == ["-n", "1000"]
     assert jobs[1].command[2:4] == ["--resume", str(checkpoint)] and jobs[1].command[-2:] == ["-n", "1000"]
     assert "extend" in jobs[0].note and "to 1000 instead of 500" in jobs[1].note
     assert "kept as it is" not in jobs[0].note + jobs[1].note and "kept as it is" in jobs[3].note
     # without -n every run keeps its own budget, and a done one is done
-    unbudgeted = plan_grid(dataclasses.replace(grid_config(logs), n_timesteps=None))
-    assert [job.action for job in unbudgeted] == ["skip", "resume", "skip", "skip"]
-    assert "-n" not in unbudgeted[1].command
+    unbudgeted = plan_grid(dataclasses.replace(grid_config(logs, seeds=range(6)), n_timesteps=None))
+    assert [job.action for job in unbudgeted] == ["skip", "resume", "skip", "skip", "skip", "skip"]
+    assert "-n" not in unbudgeted[1].command and "n_timesteps" not in unbudgeted[3].note
     _, jobs, out = run_grid(grid_config(logs), launched=(launched := []))
     assert [job.result for job in jobs] == ["done"] * 4 and len(launched) == 2
     assert "0 done already" not in out and "1 to resume, 1 to extend" in out

@@ -236,6 +236,9 @@ def test_resume_refuses_other_flags_and_finished_runs(tmp_path):
     with pytest.raises(UserError, match=r"cannot be extended: its last checkpoint, of 100 env steps, is"):
         train(train_parser().parse_args(["--resume", str(run_dir), "-n", "400"]))
     assert (run_dir / f"{RUN}.zip").is_file()  # refused before anything changed
+    (run_dir / "resume.yml").unlink()
+    with pytest.raises(UserError, match=r"cannot be extended: it ran without --save-freq, so it has no final"):
+        train(train_parser().parse_args(["--resume", str(run_dir), "-n", "400"]))
 
 
 def test_the_end_of_training_is_a_checkpoint(tmp_path):
@@ -255,20 +258,33 @@ def test_extending_a_finished_run_is_the_longer_run(tmp_path, algo):
     extend = ["--resume", str(run_dir), "-n", "800", "--verbose", "0"]
     assert train(train_parser().parse_args(extend)) == run_dir
     reference = _train(tmp_path, algo, tmp_path / "whole", 800, *flags)
-    configs, updates = [], []
+    configs, updates, buffers = [], [], []
     for folder in (run_dir, reference):
         configs.append(yaml.safe_load((folder / "config.yml").read_text()))
         assert yaml.safe_load((folder / "args.yml").read_text())["n_timesteps"] == 800
         model = ALGOS[algo].algo_class.load(folder / f"{SHORT}.zip", device="cpu")
         assert model.num_timesteps == 800
         updates.append(model._n_updates)
-        assert load_from_pkl(folder / "rl_model_replay_buffer_800_steps.pkl").size() == 80
+        buffers.append(load_from_pkl(folder / "rl_model_replay_buffer_800_steps.pkl"))
+        assert buffers[-1].size() == 80
         assert list(np.load(folder / "evaluations.npz")["timesteps"]) == [400, 800]
     assert configs[0] == configs[1] and configs[0]["n_timesteps"] == 800
     assert updates[0] == updates[1] > 0
+    # as after a kill, the episode running at the old end ends there (400 is no multiple of 150)
+    assert buffers[0].dones[39, 0] == buffers[0].timeouts[39, 0] == 1 and buffers[1].dones[39, 0] == 0
     assert (run_dir / "progress_from_400.csv").is_file()
     with pytest.raises(UserError, match="has finished"):  # now at its new budget
         train(train_parser().parse_args(["--resume", str(run_dir), "-n", "800"]))
+
+
+def test_a_kill_between_the_budget_rewrites_is_mended_on_the_next_resume(tmp_path):
+    run_dir = _train(tmp_path, "spirl", tmp_path / "logs", 200, "--save-freq", "100", "--eval-freq", "-1")
+    (run_dir / f"{RUN}.zip").unlink()  # as the extension to 300 does first, then config.yml, then args.yml
+    config = yaml.safe_load((run_dir / "config.yml").read_text())
+    (run_dir / "config.yml").write_text(yaml.safe_dump({**config, "n_timesteps": 300}))
+    train(train_parser().parse_args(["--resume", str(run_dir), "--verbose", "0"]))
+    assert yaml.safe_load((run_dir / "args.yml").read_text())["n_timesteps"] == 300
+    assert ALGOS["spirl"].algo_class.load(run_dir / f"{RUN}.zip", device="cpu").num_timesteps == 300
 
 
 # --- non-finite values --------------------------------------------------------------------------------------

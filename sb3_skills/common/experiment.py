@@ -484,6 +484,11 @@ def resumed_args(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[str
             f"The run {run_dir} has finished (it has {final.name}); extend it with --resume {run_dir} -n N "
             f"(N > {budget}), or start a new one with -i {final}."
         )
+    if state is None and final.is_file():
+        raise UserError(
+            f"The run {run_dir} cannot be extended: it ran without --save-freq, so it has no final checkpoint; "
+            f"start a new run with -i {final}."
+        )
     if state is None:
         raise UserError(
             f"The run {run_dir} has no checkpoint to resume from (it ran without --save-freq, or was killed "
@@ -499,11 +504,13 @@ def resumed_args(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[str
             f"-i {final}."
         )
     if extending:
-        # in this order, so that a kill in between leaves a run that resumes to the old or the new budget
+        # in this order, so that a kill in between leaves a run that resumes to the old or the new budget;
+        # config.yml's budget is the run's, and args.yml follows it on the next resume if a kill came between
         final.unlink(missing_ok=True)
         write_yaml(run_dir / "config.yml", {**config, "n_timesteps": extend_to})
-        write_yaml(run_dir / "args.yml", {**saved, "n_timesteps": extend_to})
         budget = extend_to
+    if saved.get("n_timesteps") != budget:
+        write_yaml(run_dir / "args.yml", {**saved, "n_timesteps": budget})
     flags = {**defaults, **saved, **{k: getattr(args, k) for k in RUNTIME_FLAGS}}
     flags.update(resume=str(run_dir), seed=config["seed"], n_timesteps=budget)
     return argparse.Namespace(**flags), state

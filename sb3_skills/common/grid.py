@@ -65,6 +65,7 @@ class RunFolder:
     env_steps: int
     args: dict[str, Any] = field(default_factory=dict, compare=False)
     n_timesteps: int | None = None  # the run's budget (config.yml)
+    extendable: bool = False  # done, with a checkpoint at its end that `train.py --resume -n` can continue
 
 
 def _read_yaml(path: Path) -> Any:
@@ -98,6 +99,14 @@ def read_run_folder(path: Path) -> RunFolder | None:
             steps = 0
     args = args if isinstance(args, dict) else {}
     budget = config.get("n_timesteps", args.get("n_timesteps"))
+    budget = int(budget) if isinstance(budget, (int, float)) else None
+    extendable = (
+        status == "done"
+        and budget is not None
+        and isinstance(state, dict)
+        and (path / str(state.get("model"))).is_file()
+        and int(state["env_steps"]) >= budget
+    )
     return RunFolder(
         path=path,
         algo=str(config["algo"]),
@@ -106,7 +115,8 @@ def read_run_folder(path: Path) -> RunFolder | None:
         status=status,
         env_steps=max(steps, 0),
         args=args,
-        n_timesteps=int(budget) if isinstance(budget, (int, float)) else None,
+        n_timesteps=budget,
+        extendable=extendable,
     )
 
 
@@ -243,8 +253,9 @@ def _extends(config: GridConfig, run: RunFolder) -> bool:
 
 
 def _differences(config: GridConfig, run: RunFolder) -> list[str]:
-    """The flags of ``config`` that ``run`` was started with differently (from its args.yml); a smaller
-    budget is none, the grid extends it."""
+    """The flags of ``config`` that ``run`` was started with differently (from its args.yml and, for the
+    budget, config.yml); a smaller budget is none where the grid extends the run."""
+    found = {**run.args, "n_timesteps": run.n_timesteps}
     wanted = {
         "n_timesteps": config.n_timesteps,
         "eval_freq": config.eval_freq,
@@ -254,10 +265,12 @@ def _differences(config: GridConfig, run: RunFolder) -> list[str]:
     }
     if not run.args:
         return []
+    extended = _extends(config, run) and (run.status == "checkpoint" or run.extendable)
     return [
-        f"{key} {run.args.get(key)!r} (not {wanted[key]!r})"
+        f"{key} {found.get(key)!r} (not {wanted[key]!r})"
         for key in COMPARED_FLAGS
-        if run.args.get(key) != wanted[key] and not (key == "n_timesteps" and _extends(config, run))
+        if found.get(key) != wanted[key]
+        and not (key == "n_timesteps" and (config.n_timesteps is None or extended))
     ]
 
 
@@ -271,8 +284,10 @@ def plan_grid(config: GridConfig) -> list[Job]:
             run = best_run(found)
             if run is None:
                 job = Job(algo, seed, "new", command=new_run_command(config, algo, seed))
-            elif run.status == "done" and not _extends(config, run):
+            elif run.status == "done" and not (_extends(config, run) and run.extendable):
                 job = Job(algo, seed, "skip", run, note=f"done in {run.path}")
+                if _extends(config, run):
+                    job.note += " (it has no checkpoint at its end to extend from)"
             elif run.status == "done":
                 job = Job(
                     algo, seed, "extend", run,
