@@ -237,7 +237,7 @@ def test_resume_refuses_other_flags_and_finished_runs(tmp_path):
         train(train_parser().parse_args(["--resume", str(run_dir), "-n", "400"]))
     assert (run_dir / f"{RUN}.zip").is_file()  # refused before anything changed
     (run_dir / "resume.yml").unlink()
-    with pytest.raises(UserError, match=r"cannot be extended: it ran without --save-freq, so it has no final"):
+    with pytest.raises(UserError, match=r"cannot be extended: it ran without --save-freq"):
         train(train_parser().parse_args(["--resume", str(run_dir), "-n", "400"]))
 
 

@@ -486,8 +486,8 @@ def resumed_args(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[str
         )
     if state is None and final.is_file():
         raise UserError(
-            f"The run {run_dir} cannot be extended: it ran without --save-freq, so it has no final checkpoint; "
-            f"start a new run with -i {final}."
+            f"The run {run_dir} cannot be extended: it ran without --save-freq, so it has no final "
+            f"checkpoint; start a new run with -i {final}."
         )
     if state is None:
         raise UserError(
