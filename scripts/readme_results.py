@@ -137,7 +137,7 @@ def protocol_lines(success: dict[str, Any]) -> list[str]:
     wall = protocol.get("wall_clock_per_run", {})
     if wall:
         parts.append(
-            "wall-clock per run (median): "
+            "wall-clock per run (median of the runs that got furthest): "
             + "; ".join(
                 f"{algo} {w['median_hours']:g} h for {_steps(w['median_env_steps'])} env steps "
                 f"({w['median_env_steps_per_s']:g} env steps/s)"
@@ -178,7 +178,7 @@ def speed_lines(bench: Path) -> list[str]:
     wall = success.get("protocol", {}).get("wall_clock_per_run", {})
     if wall:
         rates = ", ".join(f"{LABELS.get(a, a)} {w['median_env_steps_per_s']:g}" for a, w in wall.items())
-        lines.append(f"- training env steps/s, median over the benchmark's runs: {rates}")
+        lines.append(f"- training env steps/s, median over the benchmark's runs that got furthest: {rates}")
     memory = _load(bench, "memory.json") or {}
     if "peak_rss_mib" in memory:
         lines.append(

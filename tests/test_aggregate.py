@@ -182,6 +182,8 @@ def test_wall_clock_adds_up_the_progress_logs_of_a_resumed_run(tmp_path):
         elapsed={"progress.csv": 3600.0, "progress_from_500000.csv": 1800.0},
     )
     assert wall_clock_seconds(folder) == pytest.approx(5400.0)
+    # a seed just started, much faster in its warm-up, is not the measure of a run
+    write_run(tmp_path, "skimo", 1, [50_000], [0.1], elapsed={"progress.csv": 60.0})
     result = aggregate(load_run_curves(tmp_path)[0], budgets=[1_000_000], reps=REPS, machine="test machine")
     assert result["protocol"]["wall_clock_per_run"]["skimo"] == {
         "median_hours": 1.5, "median_env_steps": 1_000_000, "median_env_steps_per_s": 185.2, "runs": 1,

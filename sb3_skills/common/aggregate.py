@@ -251,7 +251,8 @@ def _p_improvement(
 def protocol(
     curves: Sequence[RunCurve], budgets: Sequence[int], reps: int, seed: int, machine: str | None = None
 ) -> dict[str, Any]:
-    """How the numbers were made: evaluation, seeds, budgets, statistics, machine and wall-clock per run."""
+    """How the numbers were made: evaluation, seeds, budgets, statistics, machine and wall-clock per run (the
+    median over each algorithm's runs that got furthest)."""
     by_algo: dict[str, list[RunCurve]] = {}
     for curve in curves:
         by_algo.setdefault(curve.algo, []).append(curve)
@@ -262,6 +263,10 @@ def protocol(
         timed = [
             (c.wall_clock_s, int(c.env_steps.max())) for c in runs if c.wall_clock_s and len(c.env_steps)
         ]
+        # only the runs that went furthest: a run just started (warm-up, no planning yet) is no measure of
+        # what a run costs, and would pull the median of a grid in progress
+        furthest = max((s for _, s in timed), default=0)
+        timed = [(t, s) for t, s in timed if s >= furthest - BUDGET_SLACK]
         if timed:
             seconds = np.array([t for t, _ in timed])
             steps = np.array([s for _, s in timed])
