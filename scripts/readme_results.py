@@ -105,6 +105,11 @@ def protocol_lines(success: dict[str, Any]) -> list[str]:
             f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}] "
             f"({n.get('skimo', '?')} against {n.get('spirl', '?')} seeds)."
         )
+    elif P_IMPROVEMENT_KEY in success:
+        lines.append(
+            "Probability that a SkiMo run beats a SPiRL run (rliable's probability of improvement): not "
+            "computed yet, as no budget has runs of both."
+        )
     parts = []
     episodes = protocol.get("eval_episodes")
     if episodes is not None:

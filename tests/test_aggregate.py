@@ -232,6 +232,11 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
         "| TD-MPC (flat SkiMo, H = 1) | - (paper: ~0) | - (paper: ~0) |" in section
     )  # not run: the gap shows
     assert "at 1M env steps (rliable's probability of improvement): **1.00**" in section
+    (bench / "maze_success.json").write_text(json.dumps({**success, P_IMPROVEMENT_KEY: None}))
+    assert "probability of improvement): not computed yet, as no budget has runs of both" in (
+        readme_results.render(bench)
+    )
+    (bench / "maze_success.json").write_text(json.dumps(success))
     assert (
         "10 deterministic evaluation episodes every 50k env steps" in section
         and "seeds: skimo 0-4" in section
