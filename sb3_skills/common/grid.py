@@ -42,8 +42,6 @@ DEFAULT_ALGOS = ("skimo", "skimo_no_cem", "skimo_no_joint", "spirl", "skill_sac"
 ABANDONED_FILE = "abandoned.yml"
 LOCK_FILE = ".benchmark.lock"
 GRID_FILE = "grid.yml"  # one entry per invocation: time, command, machine (the aggregation reads the machine)
-# Flags of a new run that a found run is compared with; a difference is reported, the run kept as it is
-COMPARED_FLAGS = ("n_timesteps", "eval_freq", "eval_episodes", "save_freq", "hyperparams")
 
 
 # --- run folders --------------------------------------------------------------------------------------
@@ -252,9 +250,12 @@ def _extends(config: GridConfig, run: RunFolder) -> bool:
     return run.n_timesteps < config.n_timesteps
 
 
-def _differences(config: GridConfig, run: RunFolder) -> list[str]:
-    """The flags of ``config`` that ``run`` was started with differently (from its args.yml and, for the
-    budget, config.yml); a smaller budget is none where the grid extends the run."""
+def _differences(config: GridConfig, run: RunFolder, extending: bool) -> list[str]:
+    """The flags of a new run that ``run`` was started with differently (from its args.yml and, for the
+    budget, config.yml), to report, the run being kept as it is; a smaller budget is none when the grid is
+    ``extending`` the run to its own."""
+    if not run.args:
+        return []
     found = {**run.args, "n_timesteps": run.n_timesteps}
     wanted = {
         "n_timesteps": config.n_timesteps,
@@ -263,15 +264,9 @@ def _differences(config: GridConfig, run: RunFolder) -> list[str]:
         "save_freq": config.save_freq,
         "hyperparams": list(config.hyperparams),
     }
-    if not run.args:
-        return []
-    extended = _extends(config, run) and (run.status == "checkpoint" or run.extendable)
-    return [
-        f"{key} {found.get(key)!r} (not {wanted[key]!r})"
-        for key in COMPARED_FLAGS
-        if found.get(key) != wanted[key]
-        and not (key == "n_timesteps" and (config.n_timesteps is None or extended))
-    ]
+    if config.n_timesteps is None or extending:
+        del found["n_timesteps"], wanted["n_timesteps"]
+    return [f"{key} {found[key]!r} (not {wanted[key]!r})" for key in wanted if found.get(key) != wanted[key]]
 
 
 def plan_grid(config: GridConfig) -> list[Job]:
@@ -282,22 +277,23 @@ def plan_grid(config: GridConfig) -> list[Job]:
         for seed in config.seeds:
             found = groups.get((algo, seed), [])
             run = best_run(found)
+            extend = run is not None and _extends(config, run)
             if run is None:
                 job = Job(algo, seed, "new", command=new_run_command(config, algo, seed))
-            elif run.status == "done" and not (_extends(config, run) and run.extendable):
-                job = Job(algo, seed, "skip", run, note=f"done in {run.path}")
-                if _extends(config, run):
-                    job.note += " (it has no checkpoint at its end to extend from)"
-            elif run.status == "done":
+            elif run.status == "done" and extend and run.extendable:
                 job = Job(
                     algo, seed, "extend", run,
                     note=f"extend {run.path} from {run.env_steps} to {config.n_timesteps} env steps",
                     command=[*resume_command(config, run.path), "-n", str(config.n_timesteps)],
                 )  # fmt: skip
+            elif run.status == "done":
+                job = Job(algo, seed, "skip", run, note=f"done in {run.path}")
+                if extend:
+                    job.note += " (it has no checkpoint at its end to extend from)"
             elif run.status == "checkpoint":
                 note = f"resume {run.path} from {run.env_steps} env steps"
                 command = resume_command(config, run.path)
-                if _extends(config, run):
+                if extend:
                     note += f", to {config.n_timesteps} instead of {run.n_timesteps}"
                     command += ["-n", str(config.n_timesteps)]
                 job = Job(algo, seed, "resume", run, note=note, command=command)
@@ -308,7 +304,7 @@ def plan_grid(config: GridConfig) -> list[Job]:
                     command=new_run_command(config, algo, seed),
                 )  # fmt: skip
             if run is not None and run.status != "dead":
-                differences = _differences(config, run)
+                differences = _differences(config, run, extend and job.action != "skip")
                 if differences:
                     job.note += f" (it was started with {', '.join(differences)}; kept as it is)"
             others = [r for r in found if r is not run and r.status != "dead"]
