@@ -18,16 +18,19 @@ REPO = Path(__file__).resolve().parents[1]
 # Writes evaluations.npz and resume.yml the way train.py's callbacks do (evaluation first, the checkpoint
 # after it), then idles as a run still training would.
 FAKE_RUN = """
-import sys, time
+import os, sys, time
 from pathlib import Path
 import numpy as np, yaml
 run, rates, exit_code = Path(sys.argv[1]), [float(r) for r in sys.argv[2].split(",")], int(sys.argv[3])
 for i, rate in enumerate(rates):
     steps = 50_000 * (i + 1)
     successes = np.array([[k < rate * 10 for k in range(10)] for rate in rates[: i + 1]])
-    np.savez(run / "evaluations.npz", timesteps=np.arange(1, i + 2) * 50_000, successes=successes)
+    # atomically, as train.py writes it: the watcher may read at any moment
+    np.savez(run / "tmp.npz", timesteps=np.arange(1, i + 2) * 50_000, successes=successes)
+    os.replace(run / "tmp.npz", run / "evaluations.npz")
     time.sleep(0.5)
-    (run / "resume.yml").write_text(yaml.safe_dump({"env_steps": steps}))
+    (run / "tmp.yml").write_text(yaml.safe_dump({"env_steps": steps}))
+    os.replace(run / "tmp.yml", run / "resume.yml")
     time.sleep(0.5)
 if exit_code:
     sys.exit(exit_code)
