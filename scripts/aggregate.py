@@ -2,6 +2,11 @@
 
     python scripts/aggregate.py          # logs/benchmark -> benchmarks/maze_success.json, maze_curves.json
 
+The runs are those in the log folder and those recorded in benchmarks/runs/ (one committed JSON per run,
+sb3_skills.common.run_records): each run folder's record is written there first, replacing the committed
+one where the run got at least as far, so a grid run in parts, on machines whose run folders are gone,
+aggregates over all of its runs, and the records alone reproduce the JSON (--log-folder with no runs).
+
 benchmarks/maze_success.json: for each algorithm and budget (env steps, "500000" ... "2000000"): ``iqm``,
 ``ci_low``, ``ci_high``, ``n_seeds`` (and ``seeds``); ``p_improvement_skimo_vs_spirl`` (``value``, its
 interval, the ``budget``: the largest where both have runs); ``protocol``. benchmarks/maze_curves.json:
@@ -19,6 +24,7 @@ from sb3_skills.common.aggregate import BOOTSTRAP_SEED, BUDGETS, P_IMPROVEMENT_K
 from sb3_skills.common.cli import run_main
 from sb3_skills.common.experiment import DEFAULT_ENV
 from sb3_skills.common.files import atomic_write_bytes
+from sb3_skills.common.run_records import RECORDS_FOLDER
 
 
 def main() -> None:
@@ -42,12 +48,17 @@ def main() -> None:
     parser.add_argument(
         "--seed", type=int, default=BOOTSTRAP_SEED, help=f"bootstrap seed (default: {BOOTSTRAP_SEED})"
     )
+    parser.add_argument(
+        "--records", default=str(RECORDS_FOLDER),
+        help=f"the committed run records, read and updated; 'none': the log folder only (default: {RECORDS_FOLDER})",
+    )  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("benchmarks/maze_success.json"))
     parser.add_argument("--curves-out", type=Path, default=Path("benchmarks/maze_curves.json"))
     args = parser.parse_args()
     success, curves, notes = aggregate_grid(
-        args.log_folder, args.env, args.algos, args.budgets, args.reps, args.curve_reps, args.seed
-    )
+        args.log_folder, args.env, args.algos, args.budgets, args.reps, args.curve_reps, args.seed,
+        records=None if args.records == "none" else Path(args.records),
+    )  # fmt: skip
     for note in notes:
         print(f"note: {note}")
     atomic_write_bytes(args.out, (json.dumps(success, indent=2) + "\n").encode())

@@ -9,6 +9,9 @@ resumable: run the same command again and a finished run is skipped, an interrup
 last checkpoint (--save-freq), and one killed before its first checkpoint starts again in a fresh folder.
 A larger -n than a run's own extends it from its final checkpoint (a 1M grid, then the same grid at 2M).
 Several grids (say, different seed counts per algorithm) can share one log folder, one after the other.
+Each run's record (its evaluations and configuration, a small JSON) goes to --records when it ends, and a
+run with no folder here whose record is finished at the budget is skipped: commit the records, and a grid
+continued on another machine or in a fresh clone runs only what is missing.
 Exits non-zero when a run failed; the others run on. Then: scripts/aggregate.py, scripts/plot.py and
 scripts/readme_results.py.
 """
@@ -25,6 +28,7 @@ from sb3_skills.common.errors import UserError
 from sb3_skills.common.experiment import DEFAULT_ENV, parse_params
 from sb3_skills.common.grid import DEFAULT_ALGOS, Grid, GridConfig, parse_seeds, summary
 from sb3_skills.common.registry import get_algo
+from sb3_skills.common.run_records import RECORDS_FOLDER
 
 
 def parser() -> argparse.ArgumentParser:
@@ -69,6 +73,10 @@ def parser() -> argparse.ArgumentParser:
         "--status-every", type=float, default=600.0, help="seconds between progress reports (default: 600)"
     )
     p.add_argument(
+        "--records", default=str(RECORDS_FOLDER),
+        help=f"the committed run records, read and written; 'none': the log folder only (default: {RECORDS_FOLDER})",
+    )  # fmt: skip
+    p.add_argument(
         "--dry-run", action="store_true", help="list what would run, and the commands; run nothing"
     )
     return p
@@ -98,6 +106,7 @@ def main() -> None:
         hyperparams=tuple(args.hyperparams),
         device=args.device,
         num_threads=args.num_threads,
+        records=None if args.records == "none" else Path(args.records),
     )
     grid = Grid(config, args.jobs, status_every=args.status_every)
     if args.dry_run:

@@ -16,10 +16,11 @@ from sb3_skills.common.aggregate import (
     aggregate_grid,
     load_run_curves,
     success_at,
-    wall_clock_seconds,
 )
+from sb3_skills.common.errors import UserError
 from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.common.grid import ABANDONED_FILE
+from sb3_skills.common.run_records import read_record, record_path, wall_clock_seconds
 
 MAZE = "sb3_skills/PointMaze40-v0"
 RUN = "sb3_skills-PointMaze40-v0"
@@ -191,6 +192,74 @@ def test_wall_clock_adds_up_the_progress_logs_of_a_resumed_run(tmp_path):
     assert result["protocol"]["machine"] == "test machine"
 
 
+def test_committed_records_alone_reproduce_the_aggregate(tmp_path):
+    """A grid run in parts: the records written from the first part's run folders, which are then gone,
+    aggregate with the second part's runs exactly as if all run folders were still there."""
+    first, second, records = tmp_path / "first", tmp_path / "second", tmp_path / "runs"
+    for seed, final in enumerate([0.1, 0.5, 0.3]):
+        write_run(first, "skimo", seed, [500_000, 1_000_000], [0.1, final], elapsed={"progress.csv": 3600.0})
+    for seed, final in enumerate([0.2, 0.9]):
+        write_run(second, "skimo", seed + 3, [500_000, 1_000_000], [0.3, final])
+        write_run(
+            first, "skimo", seed + 3, [500_000, 1_000_000], [0.3, final]
+        )  # the same runs, for reference
+    kwargs = {"budgets": [500_000, 1_000_000], "reps": REPS, "curve_reps": 200}
+    everything = aggregate_grid(first, MAZE, **kwargs)
+    for seed in range(3):
+        assert not record_path(records, "skimo", MAZE, seed).exists()
+    aggregate_grid(first, MAZE, records=records, **kwargs)  # writes the records of the five runs
+    for seed in range(3, 5):
+        record_path(records, "skimo", MAZE, seed).unlink()  # the first part only had seeds 0-2
+    record = read_record(record_path(records, "skimo", MAZE, 0))
+    assert record["evaluations"]["successes"] == ["1000000000", "1000000000"]
+    assert record["wall_clock_s"] == 3600.0 and record["finished"] is True
+    in_parts = aggregate_grid(second, MAZE, records=records, **kwargs)
+    assert in_parts[0]["skimo"] == everything[0]["skimo"] and in_parts[1] == everything[1]
+    assert sorted(p.name for p in (records / "skimo").iterdir()) == [f"{RUN}_seed_{s}.json" for s in range(5)]
+    # and with no run folder at all, the records give the same numbers
+    assert (
+        aggregate_grid(tmp_path / "gone", MAZE, records=records, **kwargs)[0]["skimo"]
+        == everything[0]["skimo"]
+    )
+
+
+def test_a_record_is_replaced_only_by_a_run_that_got_as_far(tmp_path):
+    records = tmp_path / "runs"
+    write_run(tmp_path / "old", "spirl", 0, [500_000, 1_000_000], [0.4, 0.8])
+    aggregate_grid(tmp_path / "old", MAZE, records=records, reps=REPS, curve_reps=100)
+    write_run(tmp_path / "new", "spirl", 0, [500_000], [0.1], done=False)  # started again, not as far yet
+    curves, notes = load_run_curves(tmp_path / "new", MAZE, records)
+    assert [c.folder for c in curves] == [record_path(records, "spirl", MAZE, 0)]
+    assert "got further than" in notes[0] and list(curves[0].success_rate) == [0.4, 0.8]
+    aggregate_grid(tmp_path / "new", MAZE, records=records, reps=REPS, curve_reps=100)
+    assert read_record(record_path(records, "spirl", MAZE, 0))["evaluations"]["env_steps"] == [
+        500_000,
+        1_000_000,
+    ]
+    write_run(tmp_path / "longer", "spirl", 0, [500_000, 1_000_000, 1_500_000], [0.1, 0.5, 1.0])
+    aggregate_grid(tmp_path / "longer", MAZE, records=records, reps=REPS, curve_reps=100)
+    assert read_record(record_path(records, "spirl", MAZE, 0))["evaluations"]["successes"][-1] == "1" * 10
+
+
+def test_records_of_another_configuration_or_corrupt_ones_are_refused(tmp_path):
+    records = tmp_path / "runs"
+    write_run(tmp_path / "grid", "spirl", 0, [1_000_000], [0.5])
+    aggregate_grid(tmp_path / "grid", MAZE, records=records, reps=REPS, curve_reps=100)
+    other = write_run(tmp_path / "other", "spirl", 0, [1_000_000], [0.5], n_episodes=5)
+    with pytest.raises(
+        UserError, match=r"eval_episodes 5 \(not 10\) of its committed record .*--records none"
+    ):
+        aggregate_grid(tmp_path / "other", MAZE, records=records, reps=REPS, curve_reps=100)
+    assert load_run_curves(tmp_path / "other", MAZE)[0][0].folder == other  # without records: fine
+    path = record_path(records, "spirl", MAZE, 0)
+    path.write_text(path.read_text()[:100])
+    with pytest.raises(UserError, match=f"{path} is not a readable run record"):
+        load_run_curves(tmp_path / "grid", MAZE, records)
+    path.write_text('{"algo": "spirl"}')
+    with pytest.raises(UserError, match="is not a run record: it has no env, seed"):
+        load_run_curves(tmp_path / "grid", MAZE, records)
+
+
 def _readme_results():
     spec = importlib.util.spec_from_file_location("readme_results", REPO / "scripts" / "readme_results.py")
     module = importlib.util.module_from_spec(spec)
@@ -220,7 +289,9 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
     assert "81 min of the main job to 150k env steps" in section
     end_to_end.update(minutes=None, train_minutes=None, trained_at_env_steps=None)
     (bench / "end_to_end.json").write_text(json.dumps(end_to_end))
-    assert "not reached; no evaluation up to 150k env steps had success >= 0.7" in readme_results.render(bench)
+    assert "not reached; no evaluation up to 150k env steps had success >= 0.7" in readme_results.render(
+        bench
+    )
     assert (
         "| SkiMo | **0.20** [0.20, 0.20], 5 seeds | **0.60** [0.60, 0.60], 5 seeds (paper: 0.57) |" in section
     )

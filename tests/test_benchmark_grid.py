@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import runpy
+import shutil
 import sys
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from sb3_skills.common.grid import (
     plan_grid,
     summary,
 )
+from sb3_skills.common.run_records import read_record, record_path, write_record
 
 REPO = Path(__file__).resolve().parents[1]
 MAZE = "sb3_skills/PointMaze40-v0"
@@ -210,6 +212,47 @@ def test_a_larger_budget_extends_the_runs_of_a_smaller_one(tmp_path):
     assert "0 done already" not in out and "1 to resume, 1 to extend" in out
 
 
+def make_record(records: Path, algo: str, seed: int, reached: int, n_timesteps: int, finished: bool) -> Path:
+    """A committed run record of a run folder that is not here, evaluated every 500 env steps."""
+    steps = list(range(500, reached + 1, 500))
+    args = {"eval_freq": 50_000, "eval_episodes": 10, "save_freq": 50_000, "hyperparams": []}
+    record = {
+        "algo": algo, "env": MAZE, "seed": seed, "n_timesteps": n_timesteps, "hyperparams": {}, "skills": None,
+        "args": args, "finished": finished,
+        "evaluations": {"env_steps": steps, "successes": ["0" * 10] * len(steps), "mean_return": [0.0] * len(steps)},
+    }  # fmt: skip
+    path = record_path(records, algo, MAZE, seed)
+    write_record(path, record)
+    return path
+
+
+def test_a_grid_skips_what_its_records_already_hold(tmp_path):
+    """A grid continued in a fresh clone: the committed records stand for run folders made elsewhere."""
+    logs, records = tmp_path / "logs", tmp_path / "runs"
+    recorded = make_record(records, "sac", 0, 1000, 1000, finished=True)
+    partial = make_record(records, "sac", 1, 500, 1000, finished=False)
+    make_record(records, "sac", 2, 1000, 1000, finished=True)
+    checkpoint = make_run(logs, "sac", 2, "checkpoint")  # a run folder here counts before a record
+    config = grid_config(logs, records=records)
+    jobs = plan_grid(config)
+    assert [job.action for job in jobs] == ["skip", "new", "resume", "new"]
+    assert f"recorded in {recorded} (1000 env steps;" in jobs[0].note and jobs[0].folder is None
+    assert f"its record {partial} stops at 500 env steps" in jobs[1].note and "--seed" in jobs[1].command
+    assert jobs[2].folder.path == checkpoint and jobs[3].note == ""
+    longer = plan_grid(dataclasses.replace(config, n_timesteps=2000))
+    assert longer[0].action == "new" and "stops at 1000 env steps" in longer[0].note
+    other = plan_grid(dataclasses.replace(config, eval_episodes=5))
+    assert other[0].action == "skip" and "eval_episodes 10 (not 5)" in other[0].note
+    assert [job.action for job in plan_grid(grid_config(logs))] == [
+        "new",
+        "new",
+        "resume",
+        "new",
+    ]  # no records
+    _, jobs, out = run_grid(config, launched=(launched := []))
+    assert len(launched) == 3 and [job.result for job in jobs] == ["done"] * 4 and "1 done already" in out
+
+
 def test_a_failed_run_is_reported_and_the_others_go_on(tmp_path):
     config = grid_config(tmp_path / "logs", seeds=(0, 1, 2))
     _, jobs, out = run_grid(config, jobs=1, outcomes={("sac", 1): "fail"})
@@ -273,12 +316,19 @@ def benchmark_main(argv: list[str], monkeypatch) -> int:
     return 0
 
 
+def benchmark_main_dry_run(argv: list[str], monkeypatch, capsys) -> str:
+    capsys.readouterr()
+    assert benchmark_main([*argv, "--dry-run"], monkeypatch) == 0
+    return capsys.readouterr().out
+
+
 def test_a_real_grid_resumes_a_run_through_train_py(tmp_path, monkeypatch, capsys):
     """scripts/benchmark.py as a user runs it: one tiny SAC run, its final model removed as if killed after
     its last checkpoint, then the same command again, which continues it with train.py --resume."""
-    logs = tmp_path / "logs"
+    logs, records = tmp_path / "logs", tmp_path / "runs"
     argv = [
-        "--algos", "sac", "--seeds", "1", "-n", "200", "-f", str(logs), "--eval-freq", "-1",
+        "--algos", "sac", "--seeds", "1", "-n", "200", "-f", str(logs), "--records", str(records),
+        "--eval-freq", "100", "--eval-episodes", "2",
         "--save-freq", "100", "-params", "learning_starts:100", "buffer_size:1000", "batch_size:16",
         "policy_kwargs:dict(net_arch=[32, 32])",
     ]  # fmt: skip
@@ -301,3 +351,11 @@ def test_a_real_grid_resumes_a_run_through_train_py(tmp_path, monkeypatch, capsy
     assert yaml.safe_load((folder / "config.yml").read_text())["n_timesteps"] == 300
     assert "after 300 env steps" in (logs / "sac" / "seed_0.log").read_text()
     assert not (logs / "sac" / f"{RUN}_2").exists()
+    # each time a run ended, its record was written; with the run folders gone, the grid has nothing to do
+    record = read_record(record_path(records, "sac", MAZE, 0))
+    assert record["n_timesteps"] == 300 and record["finished"] and record["source"] == str(folder)
+    assert record["hyperparams"]["batch_size"] == 16 and record["args"]["save_freq"] == 100
+    shutil.rmtree(logs)
+    assert benchmark_main(argv, monkeypatch) == 0
+    assert "skip     recorded in" in benchmark_main_dry_run(argv, monkeypatch, capsys)
+    assert not logs.exists() or not (logs / "sac").exists()

@@ -22,13 +22,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 import yaml
 
 from sb3_skills.common.errors import UserError
-from sb3_skills.common.grid import GRID_FILE, RunFolder, best_run, runs_by_key, scan_runs
+from sb3_skills.common.grid import GRID_FILE, best_run, runs_by_key, scan_runs
 from sb3_skills.common.machine import machine_description
-from sb3_skills.common.plots import load_eval_curve
+from sb3_skills.common.run_records import (
+    env_steps_reached,
+    load_records,
+    record_of_run,
+    record_path,
+    supersedes,
+    write_record,
+)
 
 BUDGETS = (500_000, 1_000_000, 1_500_000, 2_000_000)
 # Env steps past a budget at which an evaluation still counts as at it (module docstring): one skill of
@@ -55,7 +61,8 @@ def paper_value(text: str) -> float:
 
 @dataclass(frozen=True)
 class RunCurve:
-    """One run's evaluations: env steps (n,) and success rate (n,), with where it came from."""
+    """One run's evaluations: env steps (n,) and success rate (n,), with where they came from (the run folder,
+    or the record file of a run folder that is gone)."""
 
     algo: str
     seed: int
@@ -65,33 +72,40 @@ class RunCurve:
     eval_episodes: int
     eval_freq: int | None
     wall_clock_s: float | None
+    machine: str | None = None
 
 
-def wall_clock_seconds(folder: Path) -> float | None:
-    """Training time of a run from ``time/time_elapsed`` of its progress CSVs (one per start or resume).
+def curve_of_record(record: dict[str, Any], where: Path) -> RunCurve:
+    """The curve of a run record (:mod:`sb3_skills.common.run_records`)."""
+    evaluations = record["evaluations"]
+    successes = [[c == "1" for c in row] for row in evaluations["successes"]]
+    return RunCurve(
+        algo=record["algo"],
+        seed=int(record["seed"]),
+        folder=where,
+        env_steps=np.asarray(evaluations["env_steps"], dtype=np.int64),
+        success_rate=np.array([np.mean(row) if row else 0.0 for row in successes], dtype=np.float64),
+        eval_episodes=len(successes[0]) if successes else 0,
+        eval_freq=record["args"].get("eval_freq"),
+        wall_clock_s=record.get("wall_clock_s"),
+        machine=record.get("machine"),
+    )
 
-    SB3 restarts that clock at each ``learn``, so the run's time is the sum of each CSV's last value; the
-    minutes between a killed run's last checkpoint and the kill are not counted.
-    """
-    total, found = 0.0, False
-    for path in sorted(folder.glob("progress*.csv")):
-        try:
-            column = pd.read_csv(path, usecols=["time/time_elapsed"])["time/time_elapsed"].dropna()
-        except (ValueError, OSError, pd.errors.EmptyDataError):
-            continue
-        if len(column):
-            total, found = total + float(column.iloc[-1]), True
-    return total if found else None
 
+def _gather(
+    grid_folder: Path, env_id: str | None, records: Path | None
+) -> tuple[list[RunCurve], dict[Path, dict[str, Any]], list[str]]:
+    """The curve standing for every (algo, seed), the records to (re)write, and warnings.
 
-def load_run_curves(grid_folder: str | Path, env_id: str | None = None) -> tuple[list[RunCurve], list[str]]:
-    """The curve of every run under ``grid_folder`` with evaluations, one per (algo, seed), and warnings.
-
-    Where an (algo, seed) has several run folders (a run started twice by hand), the one the grid would
-    continue (:func:`~sb3_skills.common.grid.best_run`) counts, and a warning names the others.
+    Of an (algo, seed)'s run folders, the one the grid would continue
+    (:func:`~sb3_skills.common.grid.best_run`) counts, and a warning names the others. Its record replaces
+    the committed one when it got at least as far; a committed record that got further stands (the run
+    started again in a fresh log folder, say). Where the two differ in configuration, that is an error:
+    their curves do not belong to one grid.
     """
     notes: list[str] = []
-    curves = []
+    machine = _machine(grid_folder)
+    live: dict[tuple[str, int], dict[str, Any]] = {}
     for (algo, seed), runs in sorted(runs_by_key(scan_runs(grid_folder, env_id)).items()):
         with_evals = [run for run in runs if (run.path / "evaluations.npz").is_file()]
         run = best_run(with_evals)
@@ -100,24 +114,41 @@ def load_run_curves(grid_folder: str | Path, env_id: str | None = None) -> tuple
         if len(with_evals) > 1:
             others = ", ".join(str(r.path) for r in with_evals if r is not run)
             notes.append(f"{algo} seed {seed}: using {run.path}, not {others}")
-        curves.append(_curve(run))
+        record = record_of_run(run, machine)
+        if record is not None:
+            live[algo, seed] = record
+    committed = load_records(records, env_id) if records is not None else {}
+    curves, to_write = [], {}
+    for key in sorted(set(live) | set(committed)):
+        algo, seed = key
+        if key not in live:
+            path, record = committed[key]
+            curves.append(curve_of_record(record, path))
+            continue
+        record = live[key]
+        path = record_path(records, algo, record["env"], seed) if records is not None else None
+        if key in committed:
+            path, old = committed[key]
+            if not supersedes(record, old, path):
+                notes.append(
+                    f"{algo} seed {seed}: the record {path} ({env_steps_reached(old)} env steps) got further "
+                    f"than {record['source']} ({env_steps_reached(record)}); using the record"
+                )
+                curves.append(curve_of_record(old, path))
+                continue
+        curves.append(curve_of_record(record, Path(record["source"])))
+        if path is not None:
+            to_write[path] = record
+    return curves, to_write, notes
+
+
+def load_run_curves(
+    grid_folder: str | Path, env_id: str | None = None, records: Path | None = None
+) -> tuple[list[RunCurve], list[str]]:
+    """The curve of every run under ``grid_folder`` with evaluations and of every record under ``records``
+    (when given), one per (algo, seed) (see :func:`_gather`), and warnings. Writes nothing."""
+    curves, _, notes = _gather(Path(grid_folder), env_id, records)
     return curves, notes
-
-
-def _curve(run: RunFolder) -> RunCurve:
-    curve = load_eval_curve(run.path)
-    with np.load(run.path / "evaluations.npz") as data:
-        eval_episodes = int(data["successes"].shape[1]) if data["successes"].ndim == 2 else 0
-    return RunCurve(
-        algo=run.algo,
-        seed=run.seed,
-        folder=run.path,
-        env_steps=np.asarray(curve.env_steps, dtype=np.int64),
-        success_rate=np.asarray(curve.success_rate, dtype=np.float64),
-        eval_episodes=eval_episodes,
-        eval_freq=run.args.get("eval_freq"),
-        wall_clock_s=wall_clock_seconds(run.path),
-    )
 
 
 def success_at(curve: RunCurve, budget: int, slack: int = BUDGET_SLACK) -> float | None:
@@ -195,6 +226,11 @@ def _ordered_algos(curves: Sequence[RunCurve], algos: Sequence[str] | None) -> l
 
     found = {c.algo for c in curves}
     return [a for a in DEFAULT_ALGOS if a in found] + sorted(found - set(DEFAULT_ALGOS))
+
+
+def _machines(curves: Sequence[RunCurve]) -> str:
+    """The machines the runs were made on, "; "-separated (this one where no run says)."""
+    return "; ".join(sorted({c.machine for c in curves if c.machine})) or machine_description()
 
 
 def _machine(grid_folder: Path) -> str:
@@ -291,7 +327,7 @@ def protocol(
         "env_steps_reached": {
             algo: sorted(int(c.env_steps.max()) for c in runs) for algo, runs in by_algo.items()
         },
-        "machine": machine or machine_description(),
+        "machine": machine or _machines(curves),
         "wall_clock_per_run": wall_clock,
     }
 
@@ -338,13 +374,20 @@ def aggregate_grid(
     reps: int = 10_000,
     curve_reps: int = 2_000,
     seed: int = BOOTSTRAP_SEED,
+    records: Path | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any], list[str]]:
-    """``aggregate`` and ``curve_estimates`` of every run under ``grid_folder``, and the loading warnings."""
+    """``aggregate`` and ``curve_estimates`` of every run under ``grid_folder`` and every record under
+    ``records``, and the loading warnings. With ``records``, the record of each run folder that counts is
+    written there first (:mod:`sb3_skills.common.run_records`), so that the records alone give this result."""
     grid_folder = Path(grid_folder)
-    curves, notes = load_run_curves(grid_folder, env_id)
+    curves, to_write, notes = _gather(grid_folder, env_id, records)
     if not curves:
+        where = f"{grid_folder} or {records}" if records is not None else str(grid_folder)
         raise UserError(
-            f"{grid_folder} holds no run folder with evaluations (LOG_FOLDER/ALGO/ENV_N/evaluations.npz)."
+            f"{where} holds no run folder with evaluations (LOG_FOLDER/ALGO/ENV_N/evaluations.npz)"
+            + (" and no run record." if records is not None else ".")
         )
-    success = aggregate(curves, algos, budgets, reps, seed, _machine(grid_folder))
+    for path, record in to_write.items():
+        write_record(path, record)
+    success = aggregate(curves, algos, budgets, reps, seed)
     return success, curve_estimates(curves, algos, reps=curve_reps, seed=seed), notes

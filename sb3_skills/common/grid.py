@@ -8,7 +8,10 @@ env, seed), so the grid needs no bookkeeping of its own to be resumed:
   than the run's: then ``--resume -n`` extends it from its final checkpoint;
 - a run with a checkpoint (:data:`~sb3_skills.common.callbacks.RESUME_FILE`) continues with ``--resume``;
 - a run that died before its first checkpoint starts again in a fresh folder; the old folder is kept, marked
-  with :data:`ABANDONED_FILE`, and from then on ignored by the grid and by the aggregation.
+  with :data:`ABANDONED_FILE`, and from then on ignored by the grid and by the aggregation;
+- with a records folder (:mod:`sb3_skills.common.run_records`), an (algo, seed) with no run folder here but a
+  finished record of at least the grid's budget is skipped: it was run elsewhere, and its record counts. Each
+  run's record is written there when the run ends.
 
 Each run's stdout and stderr go to ``LOG_FOLDER/ALGO/seed_<S>.log`` (appended, one header per attempt),
 next to its run folders: the folder of a new run is only known once train.py has made it.
@@ -37,6 +40,15 @@ from sb3_skills.common.errors import UserError
 from sb3_skills.common.experiment import env_name
 from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.common.machine import machine_description
+from sb3_skills.common.run_records import (
+    env_steps_reached,
+    load_records,
+    read_record,
+    record_of_run,
+    record_path,
+    supersedes,
+    write_record,
+)
 
 DEFAULT_ALGOS = ("skimo", "skimo_no_cem", "skimo_no_joint", "spirl", "skill_sac", "sac", "tdmpc")
 ABANDONED_FILE = "abandoned.yml"
@@ -194,6 +206,7 @@ class GridConfig:
     hyperparams: tuple[str, ...] = ()
     device: str = "cpu"
     num_threads: int = 1
+    records: Path | None = None  # the committed run records (None: the log folder alone)
 
 
 @dataclass
@@ -269,15 +282,42 @@ def _differences(config: GridConfig, run: RunFolder, extending: bool) -> list[st
     return [f"{key} {found[key]!r} (not {wanted[key]!r})" for key in wanted if found.get(key) != wanted[key]]
 
 
+def _recorded_job(config: GridConfig, algo: str, seed: int, path: Path, record: dict[str, Any]) -> Job:
+    """The job of an (algo, seed) with a committed record but no run folder here."""
+    reached = env_steps_reached(record)
+    budget = config.n_timesteps if config.n_timesteps is not None else record["n_timesteps"]
+    as_run = RunFolder(
+        path, algo, seed, record["env"], "done", reached, record["args"], record["n_timesteps"]
+    )
+    if record["finished"] and record["n_timesteps"] is not None and record["n_timesteps"] >= budget:
+        job = Job(
+            algo, seed, "skip", note=f"recorded in {path} ({reached} env steps; its run folder is elsewhere)"
+        )
+    else:
+        job = Job(
+            algo, seed, "new", command=new_run_command(config, algo, seed),
+            note=f"its record {path} stops at {reached} env steps, and no checkpoint of it is here: a new run",
+        )  # fmt: skip
+    differences = _differences(config, as_run, extending=job.action == "new")
+    if differences:
+        job.note += f" (it was run with {', '.join(differences)})"
+    return job
+
+
 def plan_grid(config: GridConfig) -> list[Job]:
-    """What to do for every (algo, seed), from the run folders already in ``config.log_folder``."""
+    """What to do for every (algo, seed), from the run folders already in ``config.log_folder`` and the
+    records in ``config.records``."""
     groups = runs_by_key(scan_runs(config.log_folder, config.env))
+    records = load_records(config.records, config.env) if config.records is not None else {}
     jobs = []
     for algo in config.algos:
         for seed in config.seeds:
             found = groups.get((algo, seed), [])
             run = best_run(found)
             extend = run is not None and _extends(config, run)
+            if run is None and (algo, seed) in records:
+                jobs.append(_recorded_job(config, algo, seed, *records[algo, seed]))
+                continue
             if run is None:
                 job = Job(algo, seed, "new", command=new_run_command(config, algo, seed))
             elif run.status == "done" and extend and run.extendable:
@@ -494,12 +534,15 @@ class Grid:
         job.result, job.started = "running", time.monotonic()
         return process, log
 
+    def _run_of(self, job: Job) -> RunFolder | None:
+        groups = runs_by_key(scan_runs(self.config.log_folder, self.config.env))
+        return best_run(groups.get((job.algo, job.seed), []))
+
     def _finish(self, job: Job, returncode: int) -> None:
         job.returncode, job.seconds = returncode, time.monotonic() - job.started
-        run = best_run(
-            runs_by_key(scan_runs(self.config.log_folder, self.config.env)).get((job.algo, job.seed), [])
-        )
+        run = self._run_of(job)
         log_path = job.log_path(self.config.log_folder)
+        self._record(run)
         if returncode == 0 and run is not None and run.status == "done":
             job.result, job.folder = "done", run
             self.say(f"done     {job.name} in {_duration(job.seconds)}: {run.path}  [{self.counts()}]")
@@ -510,6 +553,21 @@ class Grid:
                 reason = f"exited 0 without a final model; {reason}"
             job.message = f"exit {returncode}: {reason} (log: {log_path})"
             self.say(f"FAILED   {job.name}: {job.message}  [{self.counts()}]")
+
+    def _record(self, run: RunFolder | None) -> None:
+        """Writes the run's record, unless the committed one got further; a problem is said, not raised: the
+        other runs go on, and scripts/aggregate.py says it again."""
+        if run is None or self.config.records is None:
+            return
+        try:
+            record = record_of_run(run, machine_description())
+            if record is None:
+                return
+            path = record_path(self.config.records, run.algo, run.env, run.seed)
+            if not path.is_file() or supersedes(record, read_record(path), path):
+                write_record(path, record)
+        except UserError as err:
+            self.say(f"record   {run.algo} seed {run.seed} not written: {err}")
 
     def _report_running(self, running: dict[int, tuple[Job, Process, IO[bytes]]]) -> None:
         groups = runs_by_key(scan_runs(self.config.log_folder, self.config.env))
@@ -558,6 +616,7 @@ class Grid:
                     process.wait(timeout=60)
                 log.close()
                 job.result = "interrupted"
+                self._record(self._run_of(job))
             for job in pending:
                 job.result = "interrupted"
             raise

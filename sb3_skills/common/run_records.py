@@ -1,0 +1,166 @@
+"""Run records: one small committed JSON per (algo, env, seed) with a run's evaluations and how it was made.
+
+A run folder (checkpoints, replay buffer, TensorBoard) stays on the machine that made it; its record goes to
+``benchmarks/runs/ALGO/ENV_seed_S.json`` and is committed. The aggregation reads the records, so a grid run
+in parts on different machines or days, whose earlier run folders are gone, still aggregates over every run;
+and the grid skips a run whose record already reaches the budget. A record is replaced only by a run of the
+same configuration that got at least as far.
+
+A record holds: ``algo``, ``env``, ``seed``, ``n_timesteps`` (the run's budget), ``hyperparams`` (config.yml's
+merged ones), ``skills`` (the skill checkpoint's file name), ``args`` (train.py's flags that shape results),
+``evaluations`` (``env_steps``; ``successes``, one string of 0 and 1 per evaluation, one character per
+episode; ``mean_return``), ``finished``, ``wall_clock_s``, ``machine``, ``source`` (the run folder it came
+from) and ``recorded`` (when).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from sb3_skills.common.errors import UserError
+from sb3_skills.common.experiment import env_name
+from sb3_skills.common.files import atomic_write_bytes
+
+if TYPE_CHECKING:  # the grid plans with records, so it imports this module
+    from sb3_skills.common.grid import RunFolder
+
+RECORDS_FOLDER = Path("benchmarks/runs")
+# train.py flags that change what a run's evaluations mean; the others (device, threads, paths) do not
+RECORDED_ARGS = ("eval_freq", "eval_episodes", "save_freq", "hyperparams")
+_KEYS = ("algo", "env", "seed", "n_timesteps", "hyperparams", "skills", "args", "evaluations")
+
+
+def record_path(records: Path, algo: str, env: str, seed: int) -> Path:
+    """Where the record of (``algo``, ``env``, ``seed``) lives under the records folder."""
+    return Path(records) / algo / f"{env_name(env)}_seed_{seed}.json"
+
+
+def wall_clock_seconds(folder: Path) -> float | None:
+    """Training time of a run from ``time/time_elapsed`` of its progress CSVs (one per start or resume).
+
+    SB3 restarts that clock at each ``learn``, so the run's time is the sum of each CSV's last value; the
+    minutes between a killed run's last checkpoint and the kill are not counted.
+    """
+    total, found = 0.0, False
+    for path in sorted(folder.glob("progress*.csv")):
+        try:
+            column = pd.read_csv(path, usecols=["time/time_elapsed"])["time/time_elapsed"].dropna()
+        except (ValueError, OSError, pd.errors.EmptyDataError):
+            continue
+        if len(column):
+            total, found = total + float(column.iloc[-1]), True
+    return total if found else None
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def record_of_run(run: RunFolder, machine: str) -> dict[str, Any] | None:
+    """The record of a run folder with evaluations (None without them)."""
+    path = run.path / "evaluations.npz"
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as data:
+            steps, successes, returns = data["timesteps"], data["successes"], data["results"]
+    except (OSError, ValueError, KeyError) as err:
+        raise UserError(f"{path} is unreadable ({err}); is the run still writing it?") from None
+    config = _read_yaml(run.path / "config.yml")
+    skills = config.get("skills")
+    return {
+        "algo": run.algo,
+        "env": run.env,
+        "seed": run.seed,
+        "n_timesteps": run.n_timesteps,
+        "hyperparams": config.get("hyperparams", {}),
+        "skills": Path(skills).name if skills else None,
+        "args": {key: run.args.get(key) for key in RECORDED_ARGS},
+        "evaluations": {
+            "env_steps": [int(s) for s in steps],
+            "successes": ["".join("1" if x else "0" for x in np.ravel(row)) for row in successes],
+            "mean_return": [round(float(np.mean(row)), 3) for row in returns],
+        },
+        "finished": run.status == "done",
+        "wall_clock_s": wall_clock_seconds(run.path),
+        "machine": machine,
+        "source": str(run.path),
+        "recorded": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    """A record file, checked; a corrupt or foreign file is an error naming it."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise UserError(f"{path} is not a readable run record ({err}).") from None
+    missing = [key for key in _KEYS if not isinstance(record, dict) or key not in record]
+    if missing:
+        raise UserError(f"{path} is not a run record: it has no {', '.join(missing)}.")
+    evaluations = record["evaluations"]
+    if not (
+        len(evaluations["env_steps"]) == len(evaluations["successes"]) == len(evaluations["mean_return"])
+    ):
+        raise UserError(f"{path} is a corrupt run record: its evaluations' lists differ in length.")
+    return record
+
+
+def load_records(
+    records: Path, env_id: str | None = None
+) -> dict[tuple[str, int], tuple[Path, dict[str, Any]]]:
+    """Every record under ``records`` (of ``env_id``, when given), by (algo, seed)."""
+    found: dict[tuple[str, int], tuple[Path, dict[str, Any]]] = {}
+    for path in sorted(Path(records).glob("*/*.json")):
+        record = read_record(path)
+        if env_id is None or record["env"] == env_id:
+            found[record["algo"], int(record["seed"])] = (path, record)
+    return found
+
+
+def env_steps_reached(record: dict[str, Any]) -> int:
+    """The record's last evaluation, in env steps."""
+    return max(record["evaluations"]["env_steps"], default=0)
+
+
+def configuration_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """What differs between two records' configurations (env, hyperparameters, skills, recorded flags), as
+    ``"key a (not b)"``; the budget does not count: a longer run of the same configuration extends a shorter."""
+    differences = []
+    for key in ("env", "skills"):
+        if a[key] != b[key]:
+            differences.append(f"{key} {a[key]!r} (not {b[key]!r})")
+    for group in ("hyperparams", "args"):
+        for key in sorted(set(a[group]) | set(b[group])):
+            if a[group].get(key) != b[group].get(key):
+                differences.append(f"{key} {a[group].get(key)!r} (not {b[group].get(key)!r})")
+    return differences
+
+
+def supersedes(record: dict[str, Any], committed: dict[str, Any], committed_path: Path) -> bool:
+    """Whether a run folder's ``record`` replaces the ``committed`` one of its (algo, seed): when it got at
+    least as far. Runs of other configurations are an error: their curves do not belong to one grid."""
+    differences = configuration_differences(record, committed)
+    if differences:
+        raise UserError(
+            f"{record['source']} ({record['algo']} seed {record['seed']}) was run with "
+            f"{', '.join(differences)} of its committed record {committed_path}: delete the record to "
+            "replace it, or aggregate without records (--records none)."
+        )
+    return env_steps_reached(record) >= env_steps_reached(committed)
+
+
+def write_record(path: Path, record: dict[str, Any]) -> None:
+    """Writes a record atomically, one evaluation per line (diffs of a growing run stay readable)."""
+    atomic_write_bytes(path, (json.dumps(record, indent=1) + "\n").encode())
