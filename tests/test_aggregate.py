@@ -251,6 +251,16 @@ def test_records_of_another_configuration_or_corrupt_ones_are_refused(tmp_path):
     ):
         aggregate_grid(tmp_path / "other", MAZE, records=records, reps=REPS, curve_reps=100)
     assert load_run_curves(tmp_path / "other", MAZE)[0][0].folder == other  # without records: fine
+    skills = tmp_path / "spirl.safetensors"  # the run's skills, retrained after its record was made
+    skills.write_bytes(b"first")
+    retrained = write_run(tmp_path / "retrained", "spirl", 1, [1_000_000], [0.5])
+    config = yaml.safe_load((retrained / "config.yml").read_text())
+    (retrained / "config.yml").write_text(yaml.safe_dump({**config, "skills": str(skills)}))
+    aggregate_grid(tmp_path / "retrained", MAZE, records=records, reps=REPS, curve_reps=100)
+    assert len(read_record(record_path(records, "spirl", MAZE, 1))["skills_sha256"]) == 64
+    skills.write_bytes(b"second")
+    with pytest.raises(UserError, match="other skills of the same name 'spirl.safetensors'"):
+        load_run_curves(tmp_path / "retrained", MAZE, records)
     path = record_path(records, "spirl", MAZE, 0)
     path.write_text(path.read_text()[:100])
     with pytest.raises(UserError, match=f"{path} is not a readable run record"):

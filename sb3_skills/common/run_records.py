@@ -7,7 +7,7 @@ and the grid skips a run whose record already reaches the budget. A record is re
 same configuration that got at least as far.
 
 A record holds: ``algo``, ``env``, ``seed``, ``n_timesteps`` (the run's budget), ``hyperparams`` (config.yml's
-merged ones), ``skills`` (the skill checkpoint's file name), ``args`` (train.py's flags that shape results),
+merged ones), ``skills`` (the skill checkpoint's file name) and ``skills_sha256``, ``args`` (train.py's flags that shape results),
 ``evaluations`` (``env_steps``; ``successes``, one string of 0 and 1 per evaluation, one character per
 episode; ``mean_return``), ``finished``, ``wall_clock_s``, ``machine``, ``source`` (the run folder it came
 from) and ``recorded`` (when).
@@ -15,6 +15,7 @@ from) and ``recorded`` (when).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -79,13 +80,19 @@ def record_of_run(run: RunFolder, machine: str) -> dict[str, Any] | None:
         raise UserError(f"{path} is unreadable ({err}); is the run still writing it?") from None
     config = _read_yaml(run.path / "config.yml")
     skills = config.get("skills")
+    skills_file = Path(skills) if skills else None
     return {
         "algo": run.algo,
         "env": run.env,
         "seed": run.seed,
         "n_timesteps": run.n_timesteps,
         "hyperparams": config.get("hyperparams", {}),
-        "skills": Path(skills).name if skills else None,
+        "skills": skills_file.name if skills_file else None,
+        "skills_sha256": (
+            hashlib.sha256(skills_file.read_bytes()).hexdigest()
+            if skills_file and skills_file.is_file()
+            else None
+        ),
         "args": {key: run.args.get(key) for key in RECORDED_ARGS},
         "evaluations": {
             "env_steps": [int(s) for s in steps],
@@ -141,6 +148,8 @@ def configuration_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]
     for key in ("env", "skills"):
         if a[key] != b[key]:
             differences.append(f"{key} {a[key]!r} (not {b[key]!r})")
+    if a.get("skills_sha256") and b.get("skills_sha256") and a["skills_sha256"] != b["skills_sha256"]:
+        differences.append(f"other skills of the same name {a['skills']!r} (their SHA-256 differs)")
     for group in ("hyperparams", "args"):
         for key in sorted(set(a[group]) | set(b[group])):
             if a[group].get(key) != b[group].get(key):
