@@ -74,7 +74,8 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--records", default=str(RECORDS_FOLDER),
-        help=f"the committed run records, read and written; 'none': the log folder only (default: {RECORDS_FOLDER})",
+        help="the committed run records, read and written ('none' for a trial grid, whose runs are no "
+        f"part of the benchmark; default: {RECORDS_FOLDER})",
     )  # fmt: skip
     p.add_argument(
         "--dry-run", action="store_true", help="list what would run, and the commands; run nothing"

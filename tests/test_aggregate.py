@@ -20,7 +20,7 @@ from sb3_skills.common.aggregate import (
 from sb3_skills.common.errors import UserError
 from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.common.grid import ABANDONED_FILE
-from sb3_skills.common.run_records import read_record, record_path, wall_clock_seconds
+from sb3_skills.common.run_records import read_record, record_path, update_record, wall_clock_seconds
 
 MAZE = "sb3_skills/PointMaze40-v0"
 RUN = "sb3_skills-PointMaze40-v0"
@@ -215,6 +215,9 @@ def test_committed_records_alone_reproduce_the_aggregate(tmp_path):
     assert record["wall_clock_s"] == 3600.0 and record["finished"] is True
     in_parts = aggregate_grid(second, MAZE, records=records, **kwargs)
     assert in_parts[0]["skimo"] == everything[0]["skimo"] and in_parts[1] == everything[1]
+    # the mean of the middle three of 0.1, 0.2, 0.3, 0.5, 0.9, from the runs' own numbers
+    assert in_parts[0]["skimo"]["1000000"]["iqm"] == pytest.approx((0.2 + 0.3 + 0.5) / 3)
+    assert in_parts[0]["skimo"]["1000000"]["seeds"] == [0, 1, 2, 3, 4]
     assert sorted(p.name for p in (records / "skimo").iterdir()) == [f"{RUN}_seed_{s}.json" for s in range(5)]
     # and with no run folder at all, the records give the same numbers
     assert (
@@ -247,20 +250,22 @@ def test_records_of_another_configuration_or_corrupt_ones_are_refused(tmp_path):
     aggregate_grid(tmp_path / "grid", MAZE, records=records, reps=REPS, curve_reps=100)
     other = write_run(tmp_path / "other", "spirl", 0, [1_000_000], [0.5], n_episodes=5)
     with pytest.raises(
-        UserError, match=r"eval_episodes 5 \(not 10\) of its committed record .*--records none"
+        UserError, match=r"differs from its committed record .* in eval_episodes 5 \(not 10\); delete"
     ):
         aggregate_grid(tmp_path / "other", MAZE, records=records, reps=REPS, curve_reps=100)
     assert load_run_curves(tmp_path / "other", MAZE)[0][0].folder == other  # without records: fine
-    skills = tmp_path / "spirl.safetensors"  # the run's skills, retrained after its record was made
-    skills.write_bytes(b"first")
     retrained = write_run(tmp_path / "retrained", "spirl", 1, [1_000_000], [0.5])
     config = yaml.safe_load((retrained / "config.yml").read_text())
-    (retrained / "config.yml").write_text(yaml.safe_dump({**config, "skills": str(skills)}))
-    aggregate_grid(tmp_path / "retrained", MAZE, records=records, reps=REPS, curve_reps=100)
-    assert len(read_record(record_path(records, "spirl", MAZE, 1))["skills_sha256"]) == 64
-    skills.write_bytes(b"second")
+    for sha in ("a" * 64, "b" * 64):  # train.py hashes the skills it loads into config.yml
+        skills = {"skills": "/somewhere/spirl.safetensors", "skills_sha256": sha}
+        (retrained / "config.yml").write_text(yaml.safe_dump({**config, **skills}))
+        if sha.startswith("a"):
+            aggregate_grid(
+                tmp_path / "retrained", MAZE, records=tmp_path / "runs2", reps=REPS, curve_reps=100
+            )
+    assert read_record(record_path(tmp_path / "runs2", "spirl", MAZE, 1))["skills_sha256"] == "a" * 64
     with pytest.raises(UserError, match="other skills of the same name 'spirl.safetensors'"):
-        load_run_curves(tmp_path / "retrained", MAZE, records)
+        load_run_curves(tmp_path / "retrained", MAZE, tmp_path / "runs2")
     path = record_path(records, "spirl", MAZE, 0)
     path.write_text(path.read_text()[:100])
     with pytest.raises(UserError, match=f"{path} is not a readable run record"):
@@ -268,6 +273,41 @@ def test_records_of_another_configuration_or_corrupt_ones_are_refused(tmp_path):
     path.write_text('{"algo": "spirl"}')
     with pytest.raises(UserError, match="is not a run record: it has no env, seed"):
         load_run_curves(tmp_path / "grid", MAZE, records)
+
+
+def test_an_algorithms_seeds_must_share_one_configuration(tmp_path):
+    records = tmp_path / "runs"
+    write_run(tmp_path / "a", "spirl", 0, [1_000_000], [0.5])
+    aggregate_grid(tmp_path / "a", MAZE, records=records, reps=REPS, curve_reps=100)
+    write_run(tmp_path / "b", "spirl", 1, [1_000_000], [0.5], n_episodes=20)
+    with pytest.raises(
+        UserError, match=r"are spirl runs of different configurations \(eval_episodes 20 \(not 10\)"
+    ):
+        aggregate_grid(tmp_path / "b", MAZE, records=records, reps=REPS, curve_reps=100)
+    assert not record_path(records, "spirl", MAZE, 1).exists()  # nothing written by a refused aggregate
+
+
+def test_a_record_is_not_rolled_back_or_rewritten_for_nothing(tmp_path):
+    records = tmp_path / "runs"
+    folder = write_run(tmp_path / "grid", "skimo", 0, [500_000, 1_000_000], [0.1, 0.6])
+    aggregate_grid(tmp_path / "grid", MAZE, records=records, reps=REPS, curve_reps=100)
+    path = record_path(records, "skimo", MAZE, 0)
+    finished = read_record(path)
+    stale = {
+        **finished,
+        "finished": False,
+        "evaluations": {k: v[:1] for k, v in finished["evaluations"].items()},
+    }
+    assert not update_record(records, stale)  # the grid's newer record stands against an older snapshot
+    assert not update_record(records, {**finished, "recorded": "later", "machine": "another"})
+    assert read_record(path) == finished
+    assert (
+        update_record(records, {**finished, "wall_clock_s": 1.0}) and read_record(path)["wall_clock_s"] == 1.0
+    )
+    copy = records / "skimo" / "copy.json"
+    copy.write_text(path.read_text())
+    with pytest.raises(UserError, match=f"{copy} holds the record of {path}; rename or delete it"):
+        load_run_curves(folder.parent, MAZE, records)
 
 
 def _readme_results():

@@ -9,6 +9,7 @@ import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -25,7 +26,7 @@ from sb3_skills.common.grid import (
     plan_grid,
     summary,
 )
-from sb3_skills.common.run_records import read_record, record_path, write_record
+from sb3_skills.common.run_records import read_record, record_path, update_record
 
 REPO = Path(__file__).resolve().parents[1]
 MAZE = "sb3_skills/PointMaze40-v0"
@@ -62,6 +63,15 @@ def make_run(log_folder: Path, algo: str, seed: int, status: str, n_timesteps: i
     return folder
 
 
+def write_evaluations(folder: Path, steps: list[int], rate: float = 0.5) -> None:
+    """evaluations.npz as EnvStepEvalCallback leaves it: 10 episodes per evaluation at ``steps``."""
+    successes = np.array([[i < 10 * rate for i in range(10)] for _ in steps])
+    np.savez(
+        folder / "evaluations.npz", timesteps=np.array(steps), results=100.0 * successes,
+        ep_lengths=np.full(successes.shape, 500), successes=successes,
+    )  # fmt: skip
+
+
 class FakeProcess:
     """Stands for train.py: finishes after a few polls, leaving the run folder a real run would."""
 
@@ -88,6 +98,7 @@ class FakeProcess:
         if self.outcome == "fail":
             self.log.write(b"Training...\nerror: Training stopped: critic_loss became nan at env step 700.\n")
             return 2
+        write_evaluations(folder, [500, 1000])
         (folder / f"{RUN}.zip").write_bytes(b"")
         return 0
 
@@ -215,15 +226,14 @@ def test_a_larger_budget_extends_the_runs_of_a_smaller_one(tmp_path):
 def make_record(records: Path, algo: str, seed: int, reached: int, n_timesteps: int, finished: bool) -> Path:
     """A committed run record of a run folder that is not here, evaluated every 500 env steps."""
     steps = list(range(500, reached + 1, 500))
-    args = {"eval_freq": 50_000, "eval_episodes": 10, "save_freq": 50_000, "hyperparams": []}
+    args = {"eval_freq": 50_000, "eval_episodes": 10, "hyperparams": []}
     record = {
         "algo": algo, "env": MAZE, "seed": seed, "n_timesteps": n_timesteps, "hyperparams": {}, "skills": None,
-        "args": args, "finished": finished,
+        "trained_agent": None, "args": args, "finished": finished, "source": "elsewhere",
         "evaluations": {"env_steps": steps, "successes": ["0" * 10] * len(steps), "mean_return": [0.0] * len(steps)},
     }  # fmt: skip
-    path = record_path(records, algo, MAZE, seed)
-    write_record(path, record)
-    return path
+    assert update_record(records, record)
+    return record_path(records, algo, MAZE, seed)
 
 
 def test_a_grid_skips_what_its_records_already_hold(tmp_path):
@@ -233,24 +243,57 @@ def test_a_grid_skips_what_its_records_already_hold(tmp_path):
     partial = make_record(records, "sac", 1, 500, 1000, finished=False)
     make_record(records, "sac", 2, 1000, 1000, finished=True)
     checkpoint = make_run(logs, "sac", 2, "checkpoint")  # a run folder here counts before a record
-    config = grid_config(logs, records=records)
+    make_record(records, "sac", 4, 1500, 2000, finished=False)  # an extension to 2000, stopped past 1000
+    config = grid_config(logs, seeds=range(5), records=records)
     jobs = plan_grid(config)
-    assert [job.action for job in jobs] == ["skip", "new", "resume", "new"]
+    assert [job.action for job in jobs] == ["skip", "new", "resume", "new", "skip"]
     assert f"recorded in {recorded} (1000 env steps;" in jobs[0].note and jobs[0].folder is None
     assert f"its record {partial} stops at 500 env steps" in jobs[1].note and "--seed" in jobs[1].command
     assert jobs[2].folder.path == checkpoint and jobs[3].note == ""
+    assert "save_freq" not in jobs[0].note  # checkpoints do not change what a run's evaluations mean
     longer = plan_grid(dataclasses.replace(config, n_timesteps=2000))
-    assert longer[0].action == "new" and "stops at 1000 env steps" in longer[0].note
+    assert [job.action for job in longer] == ["new", "new", "resume", "new", "new"]
+    assert "stops at 1000 env steps" in longer[0].note
     other = plan_grid(dataclasses.replace(config, eval_episodes=5))
     assert other[0].action == "skip" and "eval_episodes 10 (not 5)" in other[0].note
-    assert [job.action for job in plan_grid(grid_config(logs))] == [
-        "new",
-        "new",
-        "resume",
-        "new",
-    ]  # no records
+    no_records = plan_grid(grid_config(logs, seeds=range(5)))
+    assert [job.action for job in no_records] == ["new", "new", "resume", "new", "new"]
     _, jobs, out = run_grid(config, launched=(launched := []))
-    assert len(launched) == 3 and [job.result for job in jobs] == ["done"] * 4 and "1 done already" in out
+    assert len(launched) == 3 and [job.result for job in jobs] == ["done"] * 5 and "2 done already" in out
+    # each run's record was written as it ended; the partial one replaced, the ones that got further kept
+    assert read_record(partial)["finished"] and read_record(partial)["source"] != "elsewhere"
+    assert read_record(record_path(records, "sac", MAZE, 3))["evaluations"]["env_steps"] == [500, 1000]
+    assert read_record(record_path(records, "sac", MAZE, 2))["source"] == str(checkpoint)  # as far: replaced
+    assert read_record(recorded)["source"] == "elsewhere"
+
+
+def test_an_interrupted_or_reporting_grid_records_its_running_runs(tmp_path):
+    logs, records = tmp_path / "logs", tmp_path / "runs"
+    config = grid_config(logs, seeds=(0,), records=records)
+    started: list[FakeProcess] = []
+
+    def launch_then_interrupt(command, log):
+        folder = make_run(logs, "sac", 0, "checkpoint")
+        write_evaluations(folder, [500])
+        started.append(FakeProcess(command, log, "done"))
+        started[-1].polls = -(10**9)  # never finishes by itself
+        return started[-1]
+
+    out = io.StringIO()
+    grid = Grid(config, 1, launcher=launch_then_interrupt, poll_interval=0.001, status_every=0.0, out=out)
+    original = grid._report_running
+
+    def report_then_interrupt(running):
+        original(running)
+        assert read_record(record_path(records, "sac", MAZE, 0))["evaluations"]["env_steps"] == [500]
+        record_path(records, "sac", MAZE, 0).unlink()
+        raise KeyboardInterrupt
+
+    grid._report_running = report_then_interrupt
+    with pytest.raises(KeyboardInterrupt):
+        grid.run()
+    record = read_record(record_path(records, "sac", MAZE, 0))  # written again on the interrupt
+    assert record["finished"] is False and record["evaluations"]["successes"] == ["1111100000"]
 
 
 def test_a_failed_run_is_reported_and_the_others_go_on(tmp_path):
@@ -354,7 +397,8 @@ def test_a_real_grid_resumes_a_run_through_train_py(tmp_path, monkeypatch, capsy
     # each time a run ended, its record was written; with the run folders gone, the grid has nothing to do
     record = read_record(record_path(records, "sac", MAZE, 0))
     assert record["n_timesteps"] == 300 and record["finished"] and record["source"] == str(folder)
-    assert record["hyperparams"]["batch_size"] == 16 and record["args"]["save_freq"] == 100
+    assert record["hyperparams"]["batch_size"] == 16 and record["args"]["eval_episodes"] == 2
+    assert record["skills_sha256"] is None  # flat SAC has no skills
     shutil.rmtree(logs)
     assert benchmark_main(argv, monkeypatch) == 0
     assert "skip     recorded in" in benchmark_main_dry_run(argv, monkeypatch, capsys)

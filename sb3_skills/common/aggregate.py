@@ -22,18 +22,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from sb3_skills.common.errors import UserError
-from sb3_skills.common.grid import GRID_FILE, best_run, runs_by_key, scan_runs
+from sb3_skills.common.grid import best_run, runs_by_key, scan_runs
 from sb3_skills.common.machine import machine_description
 from sb3_skills.common.run_records import (
+    configuration_differences,
     env_steps_reached,
     load_records,
     record_of_run,
-    record_path,
     supersedes,
-    write_record,
+    update_record,
 )
 
 BUDGETS = (500_000, 1_000_000, 1_500_000, 2_000_000)
@@ -94,8 +93,8 @@ def curve_of_record(record: dict[str, Any], where: Path) -> RunCurve:
 
 def _gather(
     grid_folder: Path, env_id: str | None, records: Path | None
-) -> tuple[list[RunCurve], dict[Path, dict[str, Any]], list[str]]:
-    """The curve standing for every (algo, seed), the records to (re)write, and warnings.
+) -> tuple[list[RunCurve], list[dict[str, Any]], list[str]]:
+    """The curve standing for every (algo, seed), the run folders' records to write, and warnings.
 
     Of an (algo, seed)'s run folders, the one the grid would continue
     (:func:`~sb3_skills.common.grid.best_run`) counts, and a warning names the others. Its record replaces
@@ -104,7 +103,6 @@ def _gather(
     their curves do not belong to one grid.
     """
     notes: list[str] = []
-    machine = _machine(grid_folder)
     live: dict[tuple[str, int], dict[str, Any]] = {}
     for (algo, seed), runs in sorted(runs_by_key(scan_runs(grid_folder, env_id)).items()):
         with_evals = [run for run in runs if (run.path / "evaluations.npz").is_file()]
@@ -114,32 +112,44 @@ def _gather(
         if len(with_evals) > 1:
             others = ", ".join(str(r.path) for r in with_evals if r is not run)
             notes.append(f"{algo} seed {seed}: using {run.path}, not {others}")
-        record = record_of_run(run, machine)
+        record = record_of_run(run)
         if record is not None:
             live[algo, seed] = record
     committed = load_records(records, env_id) if records is not None else {}
-    curves, to_write = [], {}
+    chosen: dict[tuple[str, int], tuple[Path, dict[str, Any]]] = {}
+    to_write = []
     for key in sorted(set(live) | set(committed)):
         algo, seed = key
-        if key not in live:
-            path, record = committed[key]
-            curves.append(curve_of_record(record, path))
-            continue
-        record = live[key]
-        path = record_path(records, algo, record["env"], seed) if records is not None else None
-        if key in committed:
+        if key in live and key in committed and not supersedes(live[key], *reversed(committed[key])):
             path, old = committed[key]
-            if not supersedes(record, old, path):
-                notes.append(
-                    f"{algo} seed {seed}: the record {path} ({env_steps_reached(old)} env steps) got further "
-                    f"than {record['source']} ({env_steps_reached(record)}); using the record"
-                )
-                curves.append(curve_of_record(old, path))
-                continue
-        curves.append(curve_of_record(record, Path(record["source"])))
-        if path is not None:
-            to_write[path] = record
+            notes.append(
+                f"{algo} seed {seed}: the record {path} ({env_steps_reached(old)} env steps) got further "
+                f"than {live[key]['source']} ({env_steps_reached(live[key])}); using the record"
+            )
+            chosen[key] = committed[key]
+        elif key in live:
+            chosen[key] = (Path(live[key]["source"]), live[key])
+            to_write.append(live[key])
+        else:
+            chosen[key] = committed[key]
+    _check_one_configuration_per_algo(chosen)
+    curves = [curve_of_record(record, where) for where, record in chosen.values()]
     return curves, to_write, notes
+
+
+def _check_one_configuration_per_algo(chosen: dict[tuple[str, int], tuple[Path, dict[str, Any]]]) -> None:
+    """An algorithm's seeds must share one configuration: one row of the table is one configuration."""
+    first: dict[str, tuple[Path, dict[str, Any]]] = {}
+    for (algo, _), (where, record) in chosen.items():
+        if algo not in first:
+            first[algo] = (where, record)
+            continue
+        differences = configuration_differences(record, first[algo][1])
+        if differences:
+            raise UserError(
+                f"{where} and {first[algo][0]} are {algo} runs of different configurations "
+                f"({', '.join(differences)}); aggregate them apart (--algos, --records, -f)."
+            )
 
 
 def load_run_curves(
@@ -231,15 +241,6 @@ def _ordered_algos(curves: Sequence[RunCurve], algos: Sequence[str] | None) -> l
 def _machines(curves: Sequence[RunCurve]) -> str:
     """The machines the runs were made on, "; "-separated (this one where no run says)."""
     return "; ".join(sorted({c.machine for c in curves if c.machine})) or machine_description()
-
-
-def _machine(grid_folder: Path) -> str:
-    """The machine of the grid's latest invocation (grid.yml), else this one."""
-    try:
-        entries = yaml.safe_load((grid_folder / GRID_FILE).read_text())
-        return str(entries[-1]["machine"])
-    except (OSError, yaml.YAMLError, TypeError, KeyError, IndexError):
-        return machine_description()
 
 
 def aggregate(
@@ -387,7 +388,8 @@ def aggregate_grid(
             f"{where} holds no run folder with evaluations (LOG_FOLDER/ALGO/ENV_N/evaluations.npz)"
             + (" and no run record." if records is not None else ".")
         )
-    for path, record in to_write.items():
-        write_record(path, record)
+    if records is not None:
+        for record in to_write:
+            update_record(records, record)
     success = aggregate(curves, algos, budgets, reps, seed)
     return success, curve_estimates(curves, algos, reps=curve_reps, seed=seed), notes

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import ast
 import collections.abc
+import hashlib
 import inspect
 import shutil
 import sys
@@ -607,6 +608,16 @@ def train(args: argparse.Namespace) -> Path:
     return run_dir
 
 
+def weights_sha256(module: th.nn.Module) -> str:
+    """The SHA-256 of a module's parameters and buffers (names and bytes): the same weights, wherever they
+    were loaded from (a skill file, or the model zip that carries them), give the same digest."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(module.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
 def _prepare_run(
     args: argparse.Namespace,
     spec: AlgoSpec,
@@ -653,6 +664,8 @@ def _prepare_run(
                 "seed": seed,
                 "n_timesteps": hyperparams["n_timesteps"],
                 "skills": None if skills is None else skills.checkpoint_path,
+                # run records tell retrained skills of the same name apart by it
+                "skills_sha256": None if skills is None else weights_sha256(skills),
                 "trained_agent": args.trained_agent,
                 "hyperparams": {k: v for k, v in sorted(hyperparams.items()) if k != "n_timesteps"},
             },

@@ -40,15 +40,7 @@ from sb3_skills.common.errors import UserError
 from sb3_skills.common.experiment import env_name
 from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.common.machine import machine_description
-from sb3_skills.common.run_records import (
-    env_steps_reached,
-    load_records,
-    read_record,
-    record_of_run,
-    record_path,
-    supersedes,
-    write_record,
-)
+from sb3_skills.common.run_records import env_steps_reached, load_records, record_of_run, update_record
 
 DEFAULT_ALGOS = ("skimo", "skimo_no_cem", "skimo_no_joint", "spirl", "skill_sac", "sac", "tdmpc")
 ABANDONED_FILE = "abandoned.yml"
@@ -263,7 +255,9 @@ def _extends(config: GridConfig, run: RunFolder) -> bool:
     return run.n_timesteps < config.n_timesteps
 
 
-def _differences(config: GridConfig, run: RunFolder, extending: bool) -> list[str]:
+def _differences(
+    config: GridConfig, run: RunFolder, extending: bool, ignore: Sequence[str] = ()
+) -> list[str]:
     """The flags of a new run that ``run`` was started with differently (from its args.yml and, for the
     budget, config.yml), to report, the run being kept as it is; a smaller budget is none when the grid is
     ``extending`` the run to its own."""
@@ -279,6 +273,8 @@ def _differences(config: GridConfig, run: RunFolder, extending: bool) -> list[st
     }
     if config.n_timesteps is None or extending:
         del found["n_timesteps"], wanted["n_timesteps"]
+    for key in ignore:
+        del wanted[key]
     return [f"{key} {found[key]!r} (not {wanted[key]!r})" for key in wanted if found.get(key) != wanted[key]]
 
 
@@ -289,7 +285,10 @@ def _recorded_job(config: GridConfig, algo: str, seed: int, path: Path, record: 
     as_run = RunFolder(
         path, algo, seed, record["env"], "done", reached, record["args"], record["n_timesteps"]
     )
-    if record["finished"] and record["n_timesteps"] is not None and record["n_timesteps"] >= budget:
+    finished_at_budget = (
+        record["finished"] and record["n_timesteps"] is not None and record["n_timesteps"] >= budget
+    )
+    if finished_at_budget or reached >= budget:
         job = Job(
             algo, seed, "skip", note=f"recorded in {path} ({reached} env steps; its run folder is elsewhere)"
         )
@@ -298,7 +297,8 @@ def _recorded_job(config: GridConfig, algo: str, seed: int, path: Path, record: 
             algo, seed, "new", command=new_run_command(config, algo, seed),
             note=f"its record {path} stops at {reached} env steps, and no checkpoint of it is here: a new run",
         )  # fmt: skip
-    differences = _differences(config, as_run, extending=job.action == "new")
+    # a record keeps only the flags that shape evaluations (RECORDED_ARGS)
+    differences = _differences(config, as_run, job.action == "new", ignore=("save_freq",))
     if differences:
         job.note += f" (it was run with {', '.join(differences)})"
     return job
@@ -503,6 +503,7 @@ class Grid:
             f"{actions.count('resume')} to resume, {actions.count('extend')} to extend, "
             f"{actions.count('restart')} to restart, "
             f"{actions.count('new')} new; up to {self.jobs} at a time"
+            + (f"; run records in {self.config.records}" if self.config.records is not None else "")
         )
         if not to_run:
             return self.plan
@@ -555,18 +556,15 @@ class Grid:
             self.say(f"FAILED   {job.name}: {job.message}  [{self.counts()}]")
 
     def _record(self, run: RunFolder | None) -> None:
-        """Writes the run's record, unless the committed one got further; a problem is said, not raised: the
-        other runs go on, and scripts/aggregate.py says it again."""
+        """Writes the run's record (:func:`~sb3_skills.common.run_records.update_record`); a problem is said,
+        not raised: the other runs go on, and scripts/aggregate.py says it again."""
         if run is None or self.config.records is None:
             return
         try:
-            record = record_of_run(run, machine_description())
-            if record is None:
-                return
-            path = record_path(self.config.records, run.algo, run.env, run.seed)
-            if not path.is_file() or supersedes(record, read_record(path), path):
-                write_record(path, record)
-        except UserError as err:
+            record = record_of_run(run)
+            if record is not None:
+                update_record(self.config.records, record)
+        except (UserError, OSError, TypeError, ValueError) as err:
             self.say(f"record   {run.algo} seed {run.seed} not written: {err}")
 
     def _report_running(self, running: dict[int, tuple[Job, Process, IO[bytes]]]) -> None:
@@ -574,6 +572,7 @@ class Grid:
         parts = []
         for job, _, _ in running.values():
             run = best_run(groups.get((job.algo, job.seed), []))
+            self._record(run)  # a machine lost without a signal leaves the records of its last report
             steps = latest_env_steps(run.path) if run is not None else 0
             parts.append(f"{job.name} {steps} env steps ({_duration(time.monotonic() - job.started)})")
         self.say(f"running: {'; '.join(parts)}  [{self.counts()}]")

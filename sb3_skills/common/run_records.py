@@ -4,20 +4,24 @@ A run folder (checkpoints, replay buffer, TensorBoard) stays on the machine that
 ``benchmarks/runs/ALGO/ENV_seed_S.json`` and is committed. The aggregation reads the records, so a grid run
 in parts on different machines or days, whose earlier run folders are gone, still aggregates over every run;
 and the grid skips a run whose record already reaches the budget. A record is replaced only by a run of the
-same configuration that got at least as far.
+same configuration that got at least as far (:func:`update_record`, the one place records are written).
 
 A record holds: ``algo``, ``env``, ``seed``, ``n_timesteps`` (the run's budget), ``hyperparams`` (config.yml's
-merged ones), ``skills`` (the skill checkpoint's file name) and ``skills_sha256``, ``args`` (train.py's flags that shape results),
-``evaluations`` (``env_steps``; ``successes``, one string of 0 and 1 per evaluation, one character per
-episode; ``mean_return``), ``finished``, ``wall_clock_s``, ``machine``, ``source`` (the run folder it came
-from) and ``recorded`` (when).
+merged ones), ``skills`` (the skill checkpoint's file name) and ``skills_sha256`` (of their weights),
+``trained_agent`` (train.py ``-i``), ``args`` (train.py's flags that shape the evaluations), ``evaluations``
+(``env_steps``; ``successes``, one string of 0 and 1 per evaluation, one character per episode;
+``mean_return``), ``finished``, ``wall_clock_s``, ``machine``, ``source`` (the run folder it came from) and
+``recorded`` (when).
 """
 
 from __future__ import annotations
 
-import hashlib
+import contextlib
+import fcntl
 import json
+import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -28,14 +32,21 @@ import yaml
 from sb3_skills.common.errors import UserError
 from sb3_skills.common.experiment import env_name
 from sb3_skills.common.files import atomic_write_bytes
+from sb3_skills.common.machine import machine_description
 
 if TYPE_CHECKING:  # the grid plans with records, so it imports this module
     from sb3_skills.common.grid import RunFolder
 
 RECORDS_FOLDER = Path("benchmarks/runs")
-# train.py flags that change what a run's evaluations mean; the others (device, threads, paths) do not
-RECORDED_ARGS = ("eval_freq", "eval_episodes", "save_freq", "hyperparams")
-_KEYS = ("algo", "env", "seed", "n_timesteps", "hyperparams", "skills", "args", "evaluations")
+# train.py flags that change what a run's evaluations mean; the others (device, threads, checkpoints) do not
+RECORDED_ARGS = ("eval_freq", "eval_episodes", "hyperparams")
+# what makes two runs of one algorithm comparable; the budget is not part of it: a longer run of the same
+# configuration extends a shorter one
+CONFIGURATION = ("env", "skills", "trained_agent", "hyperparams", "args")
+_KEYS = ("algo", "env", "seed", "n_timesteps", "finished", *CONFIGURATION, "evaluations")
+# fields that say when and where a record was made, not what the run did
+_PROVENANCE = ("recorded", "machine", "source")
+LOCK_FILE = ".lock"
 
 
 def record_path(records: Path, algo: str, env: str, seed: int) -> Path:
@@ -68,31 +79,32 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     return data if isinstance(data, dict) else {}
 
 
-def record_of_run(run: RunFolder, machine: str) -> dict[str, Any] | None:
-    """The record of a run folder with evaluations (None without them)."""
+def record_of_run(run: RunFolder) -> dict[str, Any] | None:
+    """The record of a run folder with evaluations (None without them), made on this machine."""
     path = run.path / "evaluations.npz"
     if not path.is_file():
         return None
     try:
         with np.load(path) as data:
+            if "successes" not in data:
+                raise UserError(
+                    f"{path} has no success flags: the run's env reported no `is_success`, so its "
+                    "evaluations say nothing of success."
+                )
             steps, successes, returns = data["timesteps"], data["successes"], data["results"]
     except (OSError, ValueError, KeyError) as err:
-        raise UserError(f"{path} is unreadable ({err}); is the run still writing it?") from None
+        raise UserError(f"{path} is unreadable ({err}).") from None
     config = _read_yaml(run.path / "config.yml")
     skills = config.get("skills")
-    skills_file = Path(skills) if skills else None
     return {
         "algo": run.algo,
         "env": run.env,
         "seed": run.seed,
         "n_timesteps": run.n_timesteps,
         "hyperparams": config.get("hyperparams", {}),
-        "skills": skills_file.name if skills_file else None,
-        "skills_sha256": (
-            hashlib.sha256(skills_file.read_bytes()).hexdigest()
-            if skills_file and skills_file.is_file()
-            else None
-        ),
+        "skills": Path(skills).name if skills else None,
+        "skills_sha256": config.get("skills_sha256"),
+        "trained_agent": config.get("trained_agent"),
         "args": {key: run.args.get(key) for key in RECORDED_ARGS},
         "evaluations": {
             "env_steps": [int(s) for s in steps],
@@ -101,7 +113,7 @@ def record_of_run(run: RunFolder, machine: str) -> dict[str, Any] | None:
         },
         "finished": run.status == "done",
         "wall_clock_s": wall_clock_seconds(run.path),
-        "machine": machine,
+        "machine": machine_description(),
         "source": str(run.path),
         "recorded": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
@@ -117,9 +129,10 @@ def read_record(path: Path) -> dict[str, Any]:
     if missing:
         raise UserError(f"{path} is not a run record: it has no {', '.join(missing)}.")
     evaluations = record["evaluations"]
-    if not (
-        len(evaluations["env_steps"]) == len(evaluations["successes"]) == len(evaluations["mean_return"])
-    ):
+    lists = ("env_steps", "successes", "mean_return")
+    if not isinstance(evaluations, dict) or not all(isinstance(evaluations.get(k), list) for k in lists):
+        raise UserError(f"{path} is a corrupt run record: its evaluations lack {', '.join(lists)}.")
+    if len({len(evaluations[k]) for k in lists}) != 1:
         raise UserError(f"{path} is a corrupt run record: its evaluations' lists differ in length.")
     return record
 
@@ -127,10 +140,14 @@ def read_record(path: Path) -> dict[str, Any]:
 def load_records(
     records: Path, env_id: str | None = None
 ) -> dict[tuple[str, int], tuple[Path, dict[str, Any]]]:
-    """Every record under ``records`` (of ``env_id``, when given), by (algo, seed)."""
+    """Every record under ``records`` (of ``env_id``, when given), by (algo, seed); a file whose name is not
+    its record's (a copy, say, that would stand for another run) is an error."""
     found: dict[tuple[str, int], tuple[Path, dict[str, Any]]] = {}
     for path in sorted(Path(records).glob("*/*.json")):
         record = read_record(path)
+        expected = record_path(records, record["algo"], record["env"], int(record["seed"]))
+        if path != expected:
+            raise UserError(f"{path} holds the record of {expected}; rename or delete it.")
         if env_id is None or record["env"] == env_id:
             found[record["algo"], int(record["seed"])] = (path, record)
     return found
@@ -142,12 +159,11 @@ def env_steps_reached(record: dict[str, Any]) -> int:
 
 
 def configuration_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
-    """What differs between two records' configurations (env, hyperparameters, skills, recorded flags), as
-    ``"key a (not b)"``; the budget does not count: a longer run of the same configuration extends a shorter."""
+    """What differs between two records' configurations (:data:`CONFIGURATION`), as ``"key a (not b)"``."""
     differences = []
-    for key in ("env", "skills"):
-        if a[key] != b[key]:
-            differences.append(f"{key} {a[key]!r} (not {b[key]!r})")
+    for key in ("env", "skills", "trained_agent"):
+        if a.get(key) != b.get(key):
+            differences.append(f"{key} {a.get(key)!r} (not {b.get(key)!r})")
     if a.get("skills_sha256") and b.get("skills_sha256") and a["skills_sha256"] != b["skills_sha256"]:
         differences.append(f"other skills of the same name {a['skills']!r} (their SHA-256 differs)")
     for group in ("hyperparams", "args"):
@@ -163,13 +179,38 @@ def supersedes(record: dict[str, Any], committed: dict[str, Any], committed_path
     differences = configuration_differences(record, committed)
     if differences:
         raise UserError(
-            f"{record['source']} ({record['algo']} seed {record['seed']}) was run with "
-            f"{', '.join(differences)} of its committed record {committed_path}: delete the record to "
-            "replace it, or aggregate without records (--records none)."
+            f"{record['source']} differs from its committed record {committed_path} in "
+            f"{', '.join(differences)}; delete the record to replace it, or pass --records none."
         )
     return env_steps_reached(record) >= env_steps_reached(committed)
 
 
-def write_record(path: Path, record: dict[str, Any]) -> None:
-    """Writes a record atomically, one evaluation per line (diffs of a growing run stay readable)."""
-    atomic_write_bytes(path, (json.dumps(record, indent=1) + "\n").encode())
+@contextlib.contextmanager
+def _records_lock(records: Path) -> Iterator[None]:
+    """An flock on the records folder: the grid and scripts/aggregate.py may update one record at once."""
+    records.mkdir(parents=True, exist_ok=True)
+    fd = os.open(records / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def update_record(records: Path, record: dict[str, Any]) -> bool:
+    """Writes a run folder's ``record`` under ``records`` unless the one there got further (or says the same
+    with other provenance); returns whether it wrote. Atomic, one writer at a time, one evaluation per line."""
+    path = record_path(records, record["algo"], record["env"], int(record["seed"]))
+    with _records_lock(Path(records)):
+        if path.is_file():
+            committed = read_record(path)
+            if not supersedes(record, committed, path):
+                return False
+            if _without_provenance(committed) == _without_provenance(record):
+                return False
+        atomic_write_bytes(path, (json.dumps(record, indent=1) + "\n").encode())
+    return True
+
+
+def _without_provenance(record: dict[str, Any]) -> dict[str, Any]:
+    return {key: value for key, value in record.items() if key not in _PROVENANCE}
