@@ -72,8 +72,8 @@ def _seeds(seeds: list[int]) -> str:
 def success_table(success: dict[str, Any]) -> list[str]:
     """The markdown table: IQM [95% interval] and seeds per algorithm and budget, with the paper's value."""
     found = [key for key in success if key not in RESERVED]
-    # the grid's order; an algorithm not run yet still gets its row when the paper has values for it
-    algos = [a for a in LABELS if a in found or a in PAPER] + [a for a in found if a not in LABELS]
+    # every algorithm of the grid, in its order, has a row: one not run yet shows as a gap
+    algos = list(LABELS) + [a for a in found if a not in LABELS]
     budgets = sorted({budget for algo in algos for budget in success.get(algo, {})}, key=int)
     lines = [
         "| algorithm | " + " | ".join(f"{_steps(b)} env steps" for b in budgets) + " |",

@@ -352,6 +352,7 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
     assert (
         "| TD-MPC (flat SkiMo, H = 1) | - (paper: ~0) | - (paper: ~0) |" in section
     )  # not run: the gap shows
+    assert "| SAC (flat) | - | - |" in section  # not run and no paper value: a row all the same
     assert "at 1M env steps (rliable's probability of improvement): **1.00**" in section
     (bench / "maze_success.json").write_text(json.dumps({**success, P_IMPROVEMENT_KEY: None}))
     assert "probability of improvement): not computed yet, as no budget has runs of both" in (

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import runpy
 import shutil
 import sys
@@ -258,6 +259,13 @@ def test_a_grid_skips_what_its_records_already_hold(tmp_path):
     assert other[0].action == "skip" and "eval_episodes 10 (not 5)" in other[0].note
     no_records = plan_grid(grid_config(logs, seeds=range(5)))
     assert [job.action for job in no_records] == ["new", "new", "resume", "new", "new"]
+    # a record whose run folder is in another log folder of this machine: continued there, not started again
+    elsewhere = make_run(tmp_path / "other_logs", "sac", 1, "checkpoint")
+    record = read_record(partial)
+    partial.write_text(json.dumps({**record, "source": str(elsewhere)}))
+    there = plan_grid(config)[1]
+    assert there.action == "skip" and f"continue it with -f {tmp_path / 'other_logs'}" in there.note
+    partial.write_text(json.dumps(record))
     _, jobs, out = run_grid(config, launched=(launched := []))
     assert len(launched) == 3 and [job.result for job in jobs] == ["done"] * 5 and "2 done already" in out
     # each run's record was written as it ended; the partial one replaced, the ones that got further kept

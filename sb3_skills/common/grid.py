@@ -288,10 +288,19 @@ def _recorded_job(config: GridConfig, algo: str, seed: int, path: Path, record: 
     finished_at_budget = (
         record["finished"] and record["n_timesteps"] is not None and record["n_timesteps"] >= budget
     )
+    source = read_run_folder(Path(record["source"])) if record.get("source") else None
+    if source is not None and (source.algo, source.seed, source.env) != (algo, seed, record["env"]):
+        source = None  # another run in a folder of that name
     if finished_at_budget or reached >= budget:
         job = Job(
             algo, seed, "skip", note=f"recorded in {path} ({reached} env steps; its run folder is elsewhere)"
         )
+    elif source is not None and source.status != "dead":  # a grid on another log folder of this machine
+        job = Job(
+            algo, seed, "skip",
+            note=f"its record {path} stops at {reached} env steps, and its run folder {source.path} is on this "
+            f"machine: continue it with -f {source.path.parent.parent}",
+        )  # fmt: skip
     else:
         job = Job(
             algo, seed, "new", command=new_run_command(config, algo, seed),
