@@ -20,7 +20,13 @@ from sb3_skills.common.aggregate import (
 from sb3_skills.common.errors import UserError
 from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.common.grid import ABANDONED_FILE
-from sb3_skills.common.run_records import read_record, record_path, update_record, wall_clock_seconds
+from sb3_skills.common.run_records import (
+    RECORDS_FOLDER,
+    read_record,
+    record_path,
+    update_record,
+    wall_clock_seconds,
+)
 
 MAZE = "sb3_skills/PointMaze40-v0"
 RUN = "sb3_skills-PointMaze40-v0"
@@ -308,6 +314,18 @@ def test_a_record_is_not_rolled_back_or_rewritten_for_nothing(tmp_path):
     copy.write_text(path.read_text())
     with pytest.raises(UserError, match=f"{copy} holds the record of {path}; rename or delete it"):
         load_run_curves(folder.parent, MAZE, records)
+
+
+def test_the_records_folder_is_committed_not_ignored():
+    """The records are the benchmark's data: git must not ignore them (a `runs/` rule once did)."""
+    import shutil
+    import subprocess
+
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    probe = REPO / RECORDS_FOLDER / "spirl" / "probe.json"
+    done = subprocess.run(["git", "check-ignore", "-q", str(probe)], cwd=REPO, check=False)
+    assert done.returncode == 1, f"git ignores {probe.parent}: fix .gitignore"
 
 
 def _readme_results():
