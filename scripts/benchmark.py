@@ -9,9 +9,9 @@ resumable: run the same command again and a finished run is skipped, an interrup
 last checkpoint (--save-freq), and one killed before its first checkpoint starts again in a fresh folder.
 A larger -n than a run's own extends it from its final checkpoint (a 1M grid, then the same grid at 2M).
 Several grids (say, different seed counts per algorithm) can share one log folder, one after the other.
-Each run's record (its evaluations and configuration, a small JSON) goes to --records when it ends, and a
-run with no folder here whose record is finished at the budget is skipped: commit the records, and a grid
-continued on another machine or in a fresh clone runs only what is missing.
+Each run's record (its evaluations and configuration, a small JSON) goes to --records as it runs and when
+it ends, and a run with no folder here whose record reaches the budget is skipped: commit the records, and
+a grid continued on another machine or in a fresh clone runs only what is missing.
 Exits non-zero when a run failed; the others run on. Then: scripts/aggregate.py, scripts/plot.py and
 scripts/readme_results.py.
 """

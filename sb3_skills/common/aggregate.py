@@ -120,8 +120,8 @@ def _gather(
     to_write = []
     for key in sorted(set(live) | set(committed)):
         algo, seed = key
-        if key in live and key in committed and not supersedes(live[key], *reversed(committed[key])):
-            path, old = committed[key]
+        path, old = committed.get(key, (None, None))
+        if key in live and old is not None and not supersedes(live[key], old, path):
             notes.append(
                 f"{algo} seed {seed}: the record {path} ({env_steps_reached(old)} env steps) got further "
                 f"than {live[key]['source']} ({env_steps_reached(live[key])}); using the record"

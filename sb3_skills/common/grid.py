@@ -9,9 +9,10 @@ env, seed), so the grid needs no bookkeeping of its own to be resumed:
 - a run with a checkpoint (:data:`~sb3_skills.common.callbacks.RESUME_FILE`) continues with ``--resume``;
 - a run that died before its first checkpoint starts again in a fresh folder; the old folder is kept, marked
   with :data:`ABANDONED_FILE`, and from then on ignored by the grid and by the aggregation;
-- with a records folder (:mod:`sb3_skills.common.run_records`), an (algo, seed) with no run folder here but a
-  finished record of at least the grid's budget is skipped: it was run elsewhere, and its record counts. Each
-  run's record is written there when the run ends.
+- with a records folder (:mod:`sb3_skills.common.run_records`), an (algo, seed) with no run folder here whose
+  record reaches the grid's budget is skipped: it was run elsewhere, and its record counts (one whose run
+  folder is in another log folder of this machine is left to that folder's grid). Each run's record is
+  written there at every progress report, when the run ends and when the grid is interrupted.
 
 Each run's stdout and stderr go to ``LOG_FOLDER/ALGO/seed_<S>.log`` (appended, one header per attempt),
 next to its run folders: the folder of a new run is only known once train.py has made it.
@@ -66,6 +67,7 @@ class RunFolder:
     status: str
     env_steps: int
     args: dict[str, Any] = field(default_factory=dict, compare=False)
+    config: dict[str, Any] = field(default_factory=dict, compare=False)  # config.yml
     n_timesteps: int | None = None  # the run's budget (config.yml)
     extendable: bool = False  # done, with a checkpoint at its end that `train.py --resume -n` can continue
 
@@ -117,6 +119,7 @@ def read_run_folder(path: Path) -> RunFolder | None:
         status=status,
         env_steps=max(steps, 0),
         args=args,
+        config=config,
         n_timesteps=budget,
         extendable=extendable,
     )
@@ -283,7 +286,14 @@ def _recorded_job(config: GridConfig, algo: str, seed: int, path: Path, record: 
     reached = env_steps_reached(record)
     budget = config.n_timesteps if config.n_timesteps is not None else record["n_timesteps"]
     as_run = RunFolder(
-        path, algo, seed, record["env"], "done", reached, record["args"], record["n_timesteps"]
+        path,
+        algo,
+        seed,
+        record["env"],
+        "done",
+        reached,
+        args=record["args"],
+        n_timesteps=record["n_timesteps"],
     )
     finished_at_budget = (
         record["finished"] and record["n_timesteps"] is not None and record["n_timesteps"] >= budget

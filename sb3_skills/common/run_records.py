@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
-import yaml
 
 from sb3_skills.common.errors import UserError
 from sb3_skills.common.experiment import env_name
@@ -71,14 +70,6 @@ def wall_clock_seconds(folder: Path) -> float | None:
     return total if found else None
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
 def record_of_run(run: RunFolder) -> dict[str, Any] | None:
     """The record of a run folder with evaluations (None without them), made on this machine."""
     path = run.path / "evaluations.npz"
@@ -94,7 +85,7 @@ def record_of_run(run: RunFolder) -> dict[str, Any] | None:
             steps, successes, returns = data["timesteps"], data["successes"], data["results"]
     except (OSError, ValueError, KeyError) as err:
         raise UserError(f"{path} is unreadable ({err}).") from None
-    config = _read_yaml(run.path / "config.yml")
+    config = run.config
     skills = config.get("skills")
     return {
         "algo": run.algo,
