@@ -102,6 +102,7 @@ def test_the_plan_of_an_interrupted_grid(interrupted_grid):
     resume = jobs[1].command
     assert resume[1:4] == [str(REPO / "tests" / "fake_train.py"), "--resume", str(checkpoint)]
     assert "-n" not in resume and "--seed" not in resume  # a resumed run keeps its own flags
+    assert resume[resume.index("--save-freq") + 1] == "50000"  # but checkpoints as often as the grid says
     assert "from 500 env steps" in jobs[1].note and "died before its first checkpoint" in jobs[2].note
     new = jobs[3].command
     for flag, value in [

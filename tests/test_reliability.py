@@ -335,6 +335,12 @@ def test_the_end_of_training_is_a_checkpoint(tmp_path):
         "rl_model_250_steps.zip",
     ]
     assert yaml.safe_load((run_dir / "resume.yml").read_text())["env_steps"] == 250
+    # a continued run may checkpoint at another frequency (the grid passes its own), and keeps its other flags
+    extend = ["--resume", str(run_dir), "-n", "450", "--save-freq", "100", "--verbose", "0"]
+    assert train(train_parser().parse_args(extend)) == run_dir
+    steps = sorted(int(p.name.split("_")[2]) for p in run_dir.glob("rl_model_*_steps.zip"))
+    assert steps == [200, 250, 300, 400, 450]
+    assert yaml.safe_load((run_dir / "args.yml").read_text())["save_freq"] == 200
 
 
 @pytest.mark.parametrize("algo", ["spirl", "skimo"])

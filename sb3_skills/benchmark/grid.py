@@ -136,10 +136,11 @@ def new_run_command(config: GridConfig, algo: str, seed: int) -> list[str]:
 
 
 def resume_command(config: GridConfig, folder: Path) -> list[str]:
-    """The train.py command that continues the run in ``folder`` (its own flags; only runtime ones given)."""
+    """The train.py command that continues the run in ``folder`` (its own flags; only runtime ones given,
+    and the grid's checkpoint frequency)."""
     return [
         sys.executable, str(config.train_script), "--resume", str(folder), "--device", config.device,
-        "--num-threads", str(config.num_threads), "--verbose", "1",
+        "--num-threads", str(config.num_threads), "--verbose", "1", "--save-freq", str(config.save_freq),
     ]  # fmt: skip
 
 
@@ -150,12 +151,11 @@ def _extends(config: GridConfig, run: RunFolder) -> bool:
     return run.n_timesteps < config.n_timesteps
 
 
-def _differences(
-    config: GridConfig, run: RunFolder, extending: bool, ignore: Sequence[str] = ()
-) -> list[str]:
+def _differences(config: GridConfig, run: RunFolder, extending: bool) -> list[str]:
     """The flags of a new run that ``run`` was started with differently (from its args.yml and, for the
     budget, config.yml), to report, the run being kept as it is; a smaller budget is none when the grid is
-    ``extending`` the run to its own."""
+    ``extending`` the run to its own. ``--save-freq`` is none of them: a continued run takes the grid's, and
+    checkpoints do not change what a run measures."""
     if not run.args:
         return []
     found = {**run.args, "n_timesteps": run.n_timesteps}
@@ -163,13 +163,10 @@ def _differences(
         "n_timesteps": config.n_timesteps,
         "eval_freq": config.eval_freq,
         "eval_episodes": config.eval_episodes,
-        "save_freq": config.save_freq,
         "hyperparams": list(config.hyperparams),
     }
     if config.n_timesteps is None or extending:
         del found["n_timesteps"], wanted["n_timesteps"]
-    for key in ignore:
-        del wanted[key]
     return [f"{key} {found[key]!r} (not {wanted[key]!r})" for key in wanted if found.get(key) != wanted[key]]
 
 
@@ -222,8 +219,7 @@ def _recorded_job(config: GridConfig, algo: str, seed: int, path: Path, record: 
             note=f"its record {path} stops at {reached} env steps, and no checkpoint of it is here: a new "
                  "run",
         )  # fmt: skip
-    # a record keeps only the flags that shape evaluations (RECORDED_ARGS)
-    differences = _differences(config, as_run, job.action == "new", ignore=("save_freq",))
+    differences = _differences(config, as_run, job.action == "new")
     if differences:
         job.note += f" (it was run with {', '.join(differences)})"
     return job

@@ -20,6 +20,9 @@ from sb3_skills.experiment.run_folder import (
 
 # Flags that a resumed run takes from its command line; every other one comes from the run's args.yml
 RUNTIME_FLAGS = ("device", "num_threads", "progress", "verbose")
+# Flags that a resumed run may change, and otherwise keeps: they decide how often it is saved, not what it
+# measures
+OPTIONAL_RUNTIME_FLAGS = ("save_freq",)
 
 
 def check_run_folder(run_dir: Path) -> Path:
@@ -35,11 +38,12 @@ def resumed_args(
     """The saved flags of the run ``args.resume``, with this command's runtime flags, and its resume state;
     ``defaults`` are train.py's flag defaults, which a resumed run's command line must keep.
 
-    ``-n N`` beyond the run's budget extends it (a finished run too, from its final checkpoint): the run's
+    ``--save-freq`` may differ from the run's: checkpoints do not change what it measures. ``-n N`` beyond the
+    run's budget extends it (a finished run too, from its final checkpoint): the run's
     config.yml and args.yml then say N, and a finished run's final model is removed, to be written at N.
     """
     run_dir = check_run_folder(Path(args.resume))
-    own = [k for k in vars(args) if k not in (*RUNTIME_FLAGS, "resume", "n_timesteps")]
+    own = [k for k in vars(args) if k not in (*RUNTIME_FLAGS, *OPTIONAL_RUNTIME_FLAGS, "resume", "n_timesteps")]
     given = sorted(k for k in own if getattr(args, k) != defaults[k])
     if given:
         flags = ", ".join("--" + k.replace("_", "-") for k in given)
@@ -97,5 +101,6 @@ def resumed_args(
     if saved.get("n_timesteps") != budget:
         write_yaml(run_dir / ARGS_FILE, {**saved, "n_timesteps": budget})
     flags = {**defaults, **saved, **{k: getattr(args, k) for k in RUNTIME_FLAGS}}
+    flags.update({k: getattr(args, k) for k in OPTIONAL_RUNTIME_FLAGS if getattr(args, k) != defaults[k]})
     flags.update(resume=str(run_dir), seed=config["seed"], n_timesteps=budget)
     return argparse.Namespace(**flags), state
