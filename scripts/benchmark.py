@@ -2,6 +2,7 @@
 
     python scripts/benchmark.py --algos skimo spirl --seeds 5 -n 2000000      # 5 seeds each, 2M env steps
     python scripts/benchmark.py --algos skimo_no_cem skimo_no_joint skill_sac sac tdmpc --seeds 3 -n 1000000
+    python scripts/benchmark.py --grid benchmarks/comparison.yml -f ~/sb3-skills-runs   # the README's table
     python scripts/benchmark.py --dry-run                                    # what would run, and how
     python scripts/benchmark.py --gpus-per-run 0.25 --cpus-per-run 2         # four runs to a GPU
     python scripts/benchmark.py --address 10.0.0.1:6379                      # on a running Ray cluster
@@ -35,6 +36,7 @@ from pathlib import Path
 from sb3_skills.benchmark.grid import DEFAULT_ALGOS, GridConfig, describe, parse_seeds, summary
 from sb3_skills.benchmark.ray_grid import Grid, RayConfig
 from sb3_skills.benchmark.records import RECORDS_FOLDER
+from sb3_skills.benchmark.stages import read_grid_file, waves
 from sb3_skills.common.errors import UserError
 from sb3_skills.experiment.algos import get_algo
 from sb3_skills.experiment.cli import run_main
@@ -44,14 +46,20 @@ from sb3_skills.experiment.hyperparams import parse_params
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "--algos", nargs="+", default=list(DEFAULT_ALGOS), help=f"(default: {' '.join(DEFAULT_ALGOS)})"
-    )
+    p.add_argument("--algos", nargs="+", default=None, help=f"(default: {' '.join(DEFAULT_ALGOS)})")
     p.add_argument(
         "--seeds",
         nargs="+",
-        default=["5"],
+        default=None,
         help="a count N (seeds 0..N-1), or seeds and ranges: 0 3 7-9 (default: 5)",
+    )
+    p.add_argument(
+        "--grid",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a grid file of stages (algos, seeds, n_timesteps each), run in its order, instead of --algos, "
+        "--seeds and -n: benchmarks/comparison.yml is the README's comparison",
     )
     add_env_arguments(p)
     p.add_argument(
@@ -114,6 +122,14 @@ def parser() -> argparse.ArgumentParser:
 def main() -> None:
     args = parser().parse_args()
     check_env_id(args.env, args.gym_packages)
+    if args.grid is not None:
+        flags = {"--algos": args.algos, "--seeds": args.seeds, "-n": args.n_timesteps}
+        given = [flag for flag, value in flags.items() if value is not None]
+        if given:
+            raise UserError(
+                f"--grid {args.grid} says the algorithms, seeds and budgets; drop {', '.join(given)}."
+            )
+    args.algos = args.algos or list(DEFAULT_ALGOS)
     for algo in args.algos:
         get_algo(algo)  # an unknown name is an error before anything starts
     if len(set(args.algos)) != len(args.algos):
@@ -131,7 +147,7 @@ def main() -> None:
         raise UserError(f"--device {device} needs --gpus-per-run (0.5, say), or Ray gives the runs no GPU.")
     config = GridConfig(
         algos=tuple(args.algos),
-        seeds=tuple(parse_seeds(args.seeds)),
+        seeds=tuple(parse_seeds(args.seeds or ["5"])),
         log_folder=Path(args.log_folder),
         env=args.env,
         gym_packages=tuple(args.gym_packages),
@@ -145,16 +161,22 @@ def main() -> None:
         num_threads=args.num_threads or math.ceil(args.cpus_per_run),
         records=None if args.records == "none" else Path(args.records),
     )
-    grid = Grid(config, ray_config)
+    grid_waves = waves(read_grid_file(args.grid, config)) if args.grid is not None else [[config]]
     if args.dry_run:
-        print("\n".join(describe(grid.plan)))
+        for number, wave in enumerate(grid_waves, start=1):
+            if len(grid_waves) > 1:
+                then = " (planned again when the wave before it ends)" if number > 1 else ""
+                print(f"wave {number}{then}:")
+            print("\n".join(describe(Grid(config, ray_config, stages=wave).plan)))
         return
-    try:
-        jobs = grid.run()
-    except KeyboardInterrupt:
-        jobs = grid.plan
-        print("\n".join(summary(jobs)[0]), file=sys.stderr)
-        sys.exit(130)
+    jobs = []
+    for wave in grid_waves:
+        grid = Grid(config, ray_config, stages=wave)
+        try:
+            jobs += grid.run()
+        except KeyboardInterrupt:
+            print("\n".join(summary(jobs + grid.plan)[0]), file=sys.stderr)
+            sys.exit(130)
     lines, ok = summary(jobs)
     print("\n".join(lines))
     if not ok:

@@ -10,6 +10,9 @@ written to benchmarks/planner.json (benchmarks/planner_cuda.json with ``--device
   products; the ELUs and the rest are not counted); ``achieved_gflops``: that work over the fastest decision,
   and ``efficiency`` = achieved / peak (the peak is likewise the fastest of its repeats);
   ``achieved_gflop_per_s``: the work over the median decision;
+- ``hidden_layer``: the ceiling of ``efficiency`` for layers computed as the world model computes them: one
+  hidden layer ELU(W x + b) at the planner's shape, its product alone, and ``efficiency_ceiling`` = the
+  layer's rate / peak (the ELU and the bias are passes over memory that the product count leaves out);
 - ``ms_per_update``: one gradient update (model, actor and KL coefficient) at batch 128 x N = 10 skills;
 - ``train_env_steps_per_s``: a whole SkiMo run (SkillEnv, planning at full horizon, updates at the default
   cadence of 10 every 500 env steps), timed after a short warm-up that fills the buffer;
@@ -53,6 +56,7 @@ from sb3_skills.experiment.cli import run_main
 from sb3_skills.skills import SkillEnv, load_skills
 from sb3_skills.skimo import SkiMo
 from sb3_skills.skimo.planner import PlannerConfig
+from sb3_skills.skimo.world_model import elu_
 
 SKIMO_PLANNER = {"actor_prior_coef": 0.0, "init_from_actor": False, "exploration_noise": True}
 VARIANTS = {
@@ -105,6 +109,39 @@ def product_gflops(rows: int, inputs: int, outputs: int, device: th.device, cloc
     run()
     fastest = min(timings(run, 15 if rows * inputs * outputs < 1e9 else 5, clock)["clock"])
     return 2 * rows * inputs * outputs * products / fastest / 1e9
+
+
+def hidden_layer_ceiling(rows: int, width: int, device: th.device, clock: Clock) -> dict[str, float]:
+    """The most a planner made of the world model's hidden layers could reach: GFLOP/s of one hidden layer
+    ELU(W x + b) (W: width x width, x: width x rows) as the rollout computes it (one product with the bias,
+    then :func:`~sb3_skills.skimo.world_model.elu_` in place), beside its product alone; the ratio is the
+    share of the layer's time spent multiplying, which no scheduling of the products can raise."""
+    weight, x = th.randn(width, width, device=device) / width**0.5, th.randn(width, rows, device=device)
+    bias, out, scratch = (
+        th.randn(width, 1, device=device),
+        th.empty(width, rows, device=device),
+        th.empty(width, rows, device=device),
+    )
+    layers = max(1, int(2e8 // (rows * width * width)))
+
+    def products() -> None:
+        for _ in range(layers):
+            th.addmm(bias, weight, x, out=out)
+
+    def hidden_layers() -> None:
+        for _ in range(layers):
+            elu_(th.addmm(bias, weight, x, out=out), scratch)
+
+    products(), hidden_layers()
+    gflop = 2 * rows * width * width * layers / 1e9
+    product_s = min(timings(products, 15, clock)["clock"])
+    layer_s = min(timings(hidden_layers, 15, clock)["clock"])
+    return {
+        "shape": f"{width}x{width} @ {width}x{rows}",
+        "product_gflops": round(gflop / product_s, 1),
+        "layer_gflops": round(gflop / layer_s, 1),
+        "product_share": round(product_s / layer_s, 3),
+    }
 
 
 def peak_gflops(config: PlannerConfig, device: th.device, clock: Clock) -> dict[str, float]:
@@ -239,6 +276,13 @@ def main() -> None:
         )
     }
     peak = max(peak_by_shape.values())
+    ceiling = hidden_layer_ceiling(
+        PlannerConfig.from_kwargs(planner_kwargs).n_samples,
+        policy.world_model.dynamics[0].out_features,
+        device,
+        clock,
+    )
+    ceiling["efficiency_ceiling"] = round(ceiling["layer_gflops"] / peak, 3)
     policy.planner.config = full = PlannerConfig.from_kwargs({**planner_kwargs, "schedule_steps": 1})
 
     algo.train(gradient_steps=1, batch_size=algo.batch_size)
@@ -268,6 +312,7 @@ def main() -> None:
         "efficiency": round(main_result["achieved_gflops"] / peak, 3),
         "achieved_gflop_per_s": main_result["achieved_gflop_per_s"],
         "peak_gflops_by_shape": peak_by_shape,
+        "hidden_layer": ceiling,
         "ms_per_decision_by_horizon": main_result["ms_per_decision_by_horizon"],
         "estimated_minutes_per_1m_env_steps": minutes_per_1m(
             planner_kwargs, main_result["ms_per_decision_by_horizon"], ms_per_update

@@ -101,6 +101,7 @@ class Job:
     seed: int
     action: str  # "skip" | "resume" | "extend" | "restart" | "new"
     folder: RunFolder | None = None
+    budget: int | None = None  # the env steps it runs to (None: its config's n_timesteps)
     note: str = ""
     command: list[str] = field(default_factory=list)
     result: str = "pending"  # "pending" | "running" | one of RESULTS
@@ -238,6 +239,7 @@ def plan_grid(config: GridConfig) -> list[Job]:
             extend = run is not None and _extends(config, run)
             if run is None and (algo, seed) in records:
                 jobs.append(_recorded_job(config, algo, seed, *records[algo, seed]))
+                jobs[-1].budget = config.n_timesteps
                 continue
             if run is None:
                 job = Job(algo, seed, "new", command=new_run_command(config, algo, seed))
@@ -264,6 +266,7 @@ def plan_grid(config: GridConfig) -> list[Job]:
                     note=f"{run.path} died before its first checkpoint; restart in a fresh folder",
                     command=new_run_command(config, algo, seed),
                 )  # fmt: skip
+            job.budget = config.n_timesteps
             if run is not None and job.action != "skip":
                 _refuse_if_held(run.path, algo, seed)
             if run is not None and run.status != "dead":

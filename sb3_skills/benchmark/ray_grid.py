@@ -41,7 +41,7 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -169,15 +169,21 @@ class Grid:
     :param config: the grid
     :param ray_config: where the runs go and what each takes
     :param out: where progress goes (default: stdout)
+    :param stages: grids on ``config``'s log folder and records whose runs are all different (a wave of
+        :mod:`sb3_skills.benchmark.stages`), planned and queued in this order instead of ``config``'s
     """
 
     def __init__(
-        self, config: GridConfig, ray_config: RayConfig | None = None, out: IO[str] | None = None
+        self,
+        config: GridConfig,
+        ray_config: RayConfig | None = None,
+        out: IO[str] | None = None,
+        stages: Sequence[GridConfig] | None = None,
     ) -> None:
         self.config = config
         self.ray_config = ray_config or RayConfig()
         self.out = out or sys.stdout
-        self.plan = plan_grid(config)
+        self.plan = [job for stage in stages or [config] for job in plan_grid(stage)]
         self._processes: dict[str, tuple[str, int]] = {}  # each started run's host and pid
 
     def say(self, text: str) -> None:
@@ -276,11 +282,11 @@ class Grid:
         groups = runs_by_key(scan_runs(self.config.log_folder, self.config.env))
         return best_run(groups.get((job.algo, job.seed), []))
 
-    def _progress(self, run: RunFolder | None) -> str:
-        """How far a run got: its env steps (of its budget) and its last evaluation."""
+    def _progress(self, job: Job, run: RunFolder | None) -> str:
+        """How far a job's run got: its env steps (of the job's budget) and its last evaluation."""
         if run is None:
             return "no run folder yet"
-        text = f"{latest_env_steps(run.path)}/{self.config.n_timesteps or run.n_timesteps} env steps"
+        text = f"{latest_env_steps(run.path)}/{job.budget or run.n_timesteps} env steps"
         evaluations = read_evaluations(run.path)
         if evaluations is None or not len(evaluations.get("timesteps", ())):
             return f"{text}, no evaluation yet"
@@ -295,7 +301,7 @@ class Grid:
         record: a driver lost without a signal leaves the records of the last reports."""
         run = self._run_of(job)
         self._record(run)
-        progress = self._progress(run)
+        progress = self._progress(job, run)
         if progress != job.progress:
             job.progress = progress
             self.say(f"progress {job.name}: {progress}")
@@ -304,7 +310,7 @@ class Grid:
         job.returncode, job.seconds = returncode, time.monotonic() - job.started
         run = self._run_of(job)
         self._record(run)
-        job.progress = self._progress(run)
+        job.progress = self._progress(job, run)
         if returncode == 0 and run is not None and run.status == "done":
             job.result, job.folder = "done", run
             self.say(f"done     {job.name} in {duration(job.seconds)}: {run.path}  [{self.counts()}]")
@@ -323,7 +329,7 @@ class Grid:
             self._finish(job, 0)
             return
         self._record(run)
-        job.result, job.progress = "lost", self._progress(run)
+        job.result, job.progress = "lost", self._progress(job, run)
         if run is None:
             then = "starts it"
         elif run.status == "dead":
@@ -365,7 +371,7 @@ class Grid:
                 job.result = "interrupted"
                 run = self._run_of(job)
                 self._record(run)
-                job.progress = self._progress(run)
+                job.progress = self._progress(job, run)
 
     def _record(self, run: RunFolder | None) -> None:
         """Writes the run's record (:func:`~sb3_skills.benchmark.records.update_record`); a problem is said,

@@ -43,7 +43,8 @@ def resumed_args(
     config.yml and args.yml then say N, and a finished run's final model is removed, to be written at N.
     """
     run_dir = check_run_folder(Path(args.resume))
-    own = [k for k in vars(args) if k not in (*RUNTIME_FLAGS, *OPTIONAL_RUNTIME_FLAGS, "resume", "n_timesteps")]
+    not_own = (*RUNTIME_FLAGS, *OPTIONAL_RUNTIME_FLAGS, "resume", "n_timesteps")
+    own = [k for k in vars(args) if k not in not_own]
     given = sorted(k for k in own if getattr(args, k) != defaults[k])
     if given:
         flags = ", ".join("--" + k.replace("_", "-") for k in given)

@@ -42,7 +42,7 @@ class FastELU(nn.ELU):
         return th.maximum(x, x.clamp(_ELU_FLOOR, 0.0).exp_().sub_(1.0))
 
 
-def _elu_(x: th.Tensor, scratch: th.Tensor) -> th.Tensor:
+def elu_(x: th.Tensor, scratch: th.Tensor) -> th.Tensor:
     """x <- max(x, exp(clamp(x, -20, 0)) - 1) in place (FastELU's), with ``scratch`` (x's shape) for exp."""
     th.clamp(x, _ELU_FLOOR, 0.0, out=scratch).exp_().sub_(1.0)
     return th.maximum(x, scratch, out=x)
@@ -70,7 +70,7 @@ def _mlp_(
     layers alternate between the two ``buffers`` (width, rows), the ELU of each using the other (the layer's
     spent input) as scratch; the output layer writes into ``out`` if given."""
     for i, (weight, bias) in enumerate(layers[:-1]):
-        x = _elu_(th.addmm(bias, weight, x, out=buffers[i % 2]), buffers[(i + 1) % 2])
+        x = elu_(th.addmm(bias, weight, x, out=buffers[i % 2]), buffers[(i + 1) % 2])
     weight, bias = layers[-1]
     return th.addmm(bias, weight, x, out=out)
 
@@ -188,7 +188,7 @@ class SkillWorldModel(nn.Module):
             x = x.reshape(-1, x.shape[-1]).t()
             pair = x.new_empty(2, twins[0][0].out_features, x.shape[1])
             weight, bias = _layer(twins[0][0], twins[1][0])
-            hidden = _elu_(th.addmm(bias, weight, x), pair.view(-1, x.shape[1]))
+            hidden = elu_(th.addmm(bias, weight, x), pair.view(-1, x.shape[1]))
             values = th.cat(
                 [
                     _mlp_(y, [_layer(linear) for linear in layers[1:]], pair.unbind())
@@ -230,7 +230,7 @@ class SkillWorldModel(nn.Module):
         buffers, scratch = pair.unbind(), pair.view(2 * width, n)
         steps, next_latents = states.unbind(), states[1:, :hdim].unbind()
         for t, reward_t in enumerate(rewards.unbind()):
-            _elu_(th.addmm(first[1], first[0], steps[t], out=hidden), scratch)
+            elu_(th.addmm(first[1], first[0], steps[t], out=hidden), scratch)
             _mlp_(d_hidden, dynamics_layers, buffers, out=next_latents[t])
             _mlp_(r_hidden, reward_layers, buffers, out=reward_t)
         latents = states[:, :hdim].permute(2, 0, 1).view(*lead, horizon + 1, hdim)

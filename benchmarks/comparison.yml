@@ -1,0 +1,18 @@
+# The comparison in the README's results: every algorithm on the maze, in the order that leaves the most
+# valuable cells filled wherever the grid stops. Resume it at every start with the same command:
+#   python scripts/benchmark.py --grid benchmarks/comparison.yml -f ~/sb3-skills-runs
+# then commit benchmarks/runs/ (the run records) as they grow. Runs with committed records that reach their
+# budget (SPiRL's five seeds to 2M, SkillSAC's three to 1M) are skipped.
+
+# SkiMo as its authors' code runs it, against the variant with the actor in the plan: 3 seeds each to 0.5M
+- {algos: [skimo, skimo_actor_planner], seeds: 3, n_timesteps: 500000}
+# SkiMo's five seeds to 1M, the ablations and the baselines (one wave: different runs)
+- {algos: [skimo], seeds: 5, n_timesteps: 1000000}
+- {algos: [skimo_actor_planner, skimo_no_cem, skimo_no_joint, sac], seeds: 3, n_timesteps: 1000000}
+- {algos: [spirl], seeds: 5, n_timesteps: 2000000}
+- {algos: [skill_sac], seeds: 3, n_timesteps: 1000000}
+# Flat TD-MPC plans at every env step (about 76 ms a decision at SkiMo's sizes on the 2-core reference
+# machine, so about 4.5 h per 200k env steps): the largest budget this machine affords for three seeds.
+- {algos: [tdmpc], seeds: 3, n_timesteps: 200000}
+# SkiMo's seeds extended to the paper's last budget
+- {algos: [skimo], seeds: 5, n_timesteps: 1500000}

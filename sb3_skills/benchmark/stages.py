@@ -1,0 +1,83 @@
+"""A grid in stages, from a grid file: ``scripts/benchmark.py --grid benchmarks/comparison.yml``.
+
+A grid file is a YAML list of stages, each ``algos``, ``seeds`` (a count, or seeds and ranges as
+``--seeds`` takes them) and ``n_timesteps``; every other flag is the command line's. The stages are run in
+their order, so that a grid stopped at any point has filled the cells its file puts first::
+
+    - {algos: [skimo], seeds: 5, n_timesteps: 1000000}          # first the headline cells
+    - {algos: [sac, tdmpc], seeds: 3, n_timesteps: 1000000}
+    - {algos: [skimo], seeds: 5, n_timesteps: 1500000}          # then the same runs, extended
+
+Stages whose (algo, seed) runs are all different share a *wave*: their runs are queued together, in the
+file's order, and a free core takes the first that waits. A stage that continues a run of an earlier stage
+(the last line above) starts a new wave, planned when the wave before it has ended, from the run folders as
+that wave left them. Run the same command again at every start: each wave's plan skips what is done.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from sb3_skills.benchmark.grid import GridConfig, parse_seeds
+from sb3_skills.common.errors import UserError
+from sb3_skills.experiment.algos import get_algo
+
+STAGE_KEYS = ("algos", "seeds", "n_timesteps")
+
+
+def _stage(entry: Any, number: int, path: Path) -> dict[str, Any]:
+    """One stage of a grid file, checked: algos (names), seeds (a list), n_timesteps (positive)."""
+    where = f"Stage {number} of {path}"
+    if not isinstance(entry, dict) or sorted(entry) != sorted(STAGE_KEYS):
+        keys = sorted(entry) if isinstance(entry, dict) else type(entry).__name__
+        raise UserError(f"{where} must have exactly the keys {', '.join(STAGE_KEYS)}, got {keys}.")
+    algos = entry["algos"]
+    if not isinstance(algos, list) or not algos or not all(isinstance(a, str) for a in algos):
+        raise UserError(f"{where}: algos must be a list of algorithm names, got {algos!r}.")
+    if len(set(algos)) != len(algos):
+        raise UserError(f"{where} names an algorithm twice: {' '.join(algos)}.")
+    for algo in algos:
+        get_algo(algo)
+    seeds = parse_seeds(str(entry["seeds"]).split())
+    budget = entry["n_timesteps"]
+    if isinstance(budget, float) and budget.is_integer():
+        budget = int(budget)  # 1.5e6 in YAML
+    if not isinstance(budget, int) or isinstance(budget, bool) or budget <= 0:
+        raise UserError(f"{where}: n_timesteps must be a positive number of env steps, got {budget!r}.")
+    return {"algos": tuple(algos), "seeds": tuple(seeds), "n_timesteps": budget}
+
+
+def read_grid_file(path: Path, base: GridConfig) -> list[GridConfig]:
+    """The stages of the grid file ``path``, each ``base`` with the stage's algos, seeds and budget."""
+    if not path.is_file():
+        raise UserError(f"The grid file {path} does not exist.")
+    try:
+        entries = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        reason = " ".join(str(err).split())
+        raise UserError(f"The grid file {path} is not valid YAML ({reason}).") from None
+    if not isinstance(entries, list) or not entries:
+        raise UserError(f"The grid file {path} must be a YAML list of stages (algos, seeds, n_timesteps).")
+    return [
+        dataclasses.replace(base, **_stage(entry, number, path))
+        for number, entry in enumerate(entries, start=1)
+    ]
+
+
+def waves(stages: Sequence[GridConfig]) -> list[list[GridConfig]]:
+    """``stages`` in order, grouped into runs of consecutive stages that touch different (algo, seed)s."""
+    grouped: list[list[GridConfig]] = []
+    keys: set[tuple[str, int]] = set()
+    for stage in stages:
+        stage_keys = {(algo, seed) for algo in stage.algos for seed in stage.seeds}
+        if not grouped or keys & stage_keys:
+            grouped.append([])
+            keys = set()
+        grouped[-1].append(stage)
+        keys |= stage_keys
+    return grouped
