@@ -4,8 +4,11 @@
 # then commit benchmarks/runs/ (the run records) as they grow. Runs with committed records that reach their
 # budget (SPiRL's five seeds to 2M, SkillSAC's three to 1M) are skipped.
 
-# SkiMo as its authors' code runs it, against the variant with the actor in the plan: 3 seeds each to 0.5M
-- {algos: [skimo, skimo_actor_planner], seeds: 3, n_timesteps: 500000}
+# SkiMo as its authors' code runs it, against the variant with the actor in the plan: 3 seeds each to 0.5M,
+# a seed of both at a time
+- {algos: [skimo, skimo_actor_planner], seeds: [0], n_timesteps: 500000}
+- {algos: [skimo, skimo_actor_planner], seeds: [1], n_timesteps: 500000}
+- {algos: [skimo, skimo_actor_planner], seeds: [2], n_timesteps: 500000}
 # SkiMo's five seeds to 1M, the ablations and the baselines (one wave: different runs)
 - {algos: [skimo], seeds: 5, n_timesteps: 1000000}
 - {algos: [skimo_actor_planner, skimo_no_cem, skimo_no_joint, sac], seeds: 3, n_timesteps: 1000000}

@@ -30,6 +30,7 @@ def test_the_stages_of_a_grid_file_and_their_waves(tmp_path):
             tmp_path / "grid.yml",
             "- {algos: [sac], seeds: 2, n_timesteps: 1000}\n"
             "- {algos: [spirl, tdmpc], seeds: '0 3-4', n_timesteps: 2.0e+3}\n"
+            "- {algos: [skimo], seeds: [2, 7], n_timesteps: 500}\n"
             "- {algos: [sac], seeds: 3, n_timesteps: 3000}\n",
         ),
         base,
@@ -37,14 +38,18 @@ def test_the_stages_of_a_grid_file_and_their_waves(tmp_path):
     assert [(s.algos, s.seeds, s.n_timesteps) for s in stages] == [
         (("sac",), (0, 1), 1000),
         (("spirl", "tdmpc"), (0, 3, 4), 2000),
+        (("skimo",), (2, 7), 500),
         (("sac",), (0, 1, 2), 3000),
     ]
     assert all(s.eval_episodes == 5 and s.log_folder == base.log_folder for s in stages)  # the rest: base's
     # the third stage continues runs of the first, so it waits for the first two to end
-    assert [[s.n_timesteps for s in wave] for wave in waves(stages)] == [[1000, 2000], [3000]]
+    assert [[s.n_timesteps for s in wave] for wave in waves(stages)] == [[1000, 2000, 500], [3000]]
     # the shipped comparison: SkiMo's decision runs, then SkiMo to 1M with the rest, then SkiMo to 1.5M
     shipped = waves(read_grid_file(COMPARISON, base))
-    assert [len(wave) for wave in shipped] == [1, 5, 1]
+    assert [len(wave) for wave in shipped] == [3, 5, 1]
+    assert [(s.algos, s.seeds) for s in shipped[0]] == [
+        (("skimo", "skimo_actor_planner"), (seed,)) for seed in range(3)
+    ]
     assert shipped[1][0].algos == ("skimo",) and shipped[1][0].seeds == tuple(range(5))
     assert shipped[2][0].algos == ("skimo",) and shipped[2][0].n_timesteps == 1_500_000
 
@@ -63,6 +68,7 @@ def test_the_stages_of_a_grid_file_and_their_waves(tmp_path):
         ("- {algos: [sac, sac], seeds: 2, n_timesteps: 10}\n", "names an algorithm twice"),
         ("- {algos: [nope], seeds: 2, n_timesteps: 10}\n", "nope"),
         ("- {algos: [sac], seeds: 2-x, n_timesteps: 10}\n", "--seeds takes a count"),
+        ("- {algos: [sac], seeds: [1, 1], n_timesteps: 10}\n", "must name each seed .* once"),
         ("- {algos: [sac], seeds: 2, n_timesteps: -5}\n", "n_timesteps must be a positive number"),
     ],
 )

@@ -1,17 +1,20 @@
 """A grid in stages, from a grid file: ``scripts/benchmark.py --grid benchmarks/comparison.yml``.
 
-A grid file is a YAML list of stages, each ``algos``, ``seeds`` (a count, or seeds and ranges as
-``--seeds`` takes them) and ``n_timesteps``; every other flag is the command line's. The stages are run in
-their order, so that a grid stopped at any point has filled the cells its file puts first::
+A grid file is a YAML list of stages, each ``algos``, ``seeds`` (a count or seeds and ranges as
+``--seeds`` takes them, or a list of seeds) and ``n_timesteps``; every other flag is the command line's.
+The stages are run in their order, so that a grid stopped at any point has filled the cells its file puts
+first::
 
-    - {algos: [skimo], seeds: 5, n_timesteps: 1000000}          # first the headline cells
+    - {algos: [skimo, spirl], seeds: [0], n_timesteps: 1000000}  # seed 0 of both first
+    - {algos: [skimo, spirl], seeds: 1-4, n_timesteps: 1000000}
     - {algos: [sac, tdmpc], seeds: 3, n_timesteps: 1000000}
-    - {algos: [skimo], seeds: 5, n_timesteps: 1500000}          # then the same runs, extended
+    - {algos: [skimo], seeds: 5, n_timesteps: 1500000}           # then the same runs, extended
 
 Stages whose (algo, seed) runs are all different share a *wave*: their runs are queued together, in the
-file's order, and a free core takes the first that waits. A stage that continues a run of an earlier stage
-(the last line above) starts a new wave, planned when the wave before it has ended, from the run folders as
-that wave left them. Run the same command again at every start: each wave's plan skips what is done.
+file's order (within a stage, algorithm by algorithm), and a free core takes the first that waits. A stage
+that continues a run of an earlier stage (the last line above) starts a new wave, planned when the wave
+before it has ended, from the run folders as that wave left them. Run the same command again at every
+start: each wave's plan skips what is done.
 """
 
 from __future__ import annotations
@@ -43,7 +46,16 @@ def _stage(entry: Any, number: int, path: Path) -> dict[str, Any]:
         raise UserError(f"{where} names an algorithm twice: {' '.join(algos)}.")
     for algo in algos:
         get_algo(algo)
-    seeds = parse_seeds(str(entry["seeds"]).split())
+    seeds = entry["seeds"]
+    if isinstance(seeds, list):  # explicit seeds
+        if (
+            not seeds
+            or not all(isinstance(seed, int) and seed >= 0 for seed in seeds)
+            or len(set(seeds)) < len(seeds)
+        ):
+            raise UserError(f"{where}: a list of seeds must name each seed (an integer) once, got {seeds!r}.")
+    else:  # a count, or seeds and ranges
+        seeds = parse_seeds(str(seeds).split())
     budget = entry["n_timesteps"]
     if isinstance(budget, float) and budget.is_integer():
         budget = int(budget)  # 1.5e6 in YAML
