@@ -30,7 +30,14 @@ class NonFiniteError(UserError):
 
 
 def check_finite(env_step: int, **values: Any) -> None:
-    """Raises :class:`NonFiniteError` for the first of ``values`` (numbers, arrays, tensors) not finite."""
+    """Raises :class:`NonFiniteError` for the first of ``values`` (numbers, arrays, tensors) not finite.
+
+    Tensors are first checked together on their device, so that finite ones (the usual case) cost a GPU one
+    wait, not one per value."""
+    tensors = [value.detach() for value in values.values() if isinstance(value, th.Tensor)]
+    if tensors and len(tensors) == len(values) and len({t.device for t in tensors}) == 1:
+        if bool(th.stack([th.isfinite(t).all() for t in tensors]).all()):
+            return
     for what, value in values.items():
         array = np.asarray(value.detach().cpu() if isinstance(value, th.Tensor) else value, dtype=np.float64)
         if not np.all(np.isfinite(array)):

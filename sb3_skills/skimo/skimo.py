@@ -334,7 +334,7 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         wm = self.policy.world_model
         self._update_learning_rate([self.policy.model_optimizer, self.policy.actor_optimizer])
-        logs: dict[str, list[float]] = defaultdict(list)
+        logs: dict[str, list[th.Tensor]] = defaultdict(list)  # read back once per round, not per update
         if self.catch_up and self._n_updates == 0:
             gradient_steps = max(
                 gradient_steps, self.learning_starts * self.gradient_steps // self.train_every
@@ -362,7 +362,7 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
             if kl_coef_loss is not None:
                 check_finite(self.num_timesteps, kl_coef_loss=kl_coef_loss)
                 self.kl_coefficient.step(kl_coef_loss)
-                logs["kl_coef_loss"].append(kl_coef_loss.item())
+                logs["kl_coef_loss"].append(kl_coef_loss.detach())
 
             self._n_updates += 1
             if self._n_updates % self.target_update_interval == 0:
@@ -376,11 +376,14 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
                 "actor_grad_norm": actor_grad,
                 **terms,
             }.items():
-                logs[name].append(value.item())
+                logs[name].append(th.as_tensor(value).detach())
 
         planner = self.policy.planner.config
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/plan_horizon", planner.horizon_at(self.num_timesteps))
         self.logger.record("train/plan_min_std", planner.min_std_at(self.num_timesteps))
-        for name, values in logs.items():
-            self.logger.record(f"train/{name}", float(np.mean(values)))
+        means = (
+            th.stack([th.stack(values).float().mean() for values in logs.values()]).tolist() if logs else []
+        )
+        for name, mean in zip(logs, means, strict=True):
+            self.logger.record(f"train/{name}", mean)
