@@ -14,10 +14,12 @@ from sb3_skills.benchmark import readme
 from sb3_skills.benchmark.aggregate import (
     P_IMPROVEMENT_KEY,
     P_IMPROVEMENT_TRAINING_KEY,
+    RESERVED_KEYS,
     aggregate,
     aggregate_grid,
     curve_estimates,
     load_run_curves,
+    p_improvement_key,
     success_at,
 )
 from sb3_skills.benchmark.records import (
@@ -157,8 +159,25 @@ def test_probability_of_improvement_at_the_largest_budget_both_reached(tmp_path)
         "n_seeds": {"skimo": 5, "spirl": 4},
     }
     assert result[P_IMPROVEMENT_TRAINING_KEY] is None  # no run has its training episodes recorded
-    assert list(result) == ["skimo", "spirl", P_IMPROVEMENT_KEY, P_IMPROVEMENT_TRAINING_KEY, "protocol"]
-    assert result["protocol"]["env_steps_reached"] == {"skimo": [1_500_000] * 5, "spirl": [2_000_000] * 4}
+    assert list(result) == ["skimo", "spirl", *RESERVED_KEYS]
+    assert result[p_improvement_key("skimo", "skimo_actor_planner")] is None  # the variant never ran
+    # the variant against the default, at the largest budget both reached
+    for seed in range(3):
+        write_run(tmp_path, "skimo_actor_planner", seed, [500_000, 1_000_000], [0.9, 1.0])
+    result = aggregate(load_run_curves(tmp_path)[0], reps=REPS)
+    assert result[p_improvement_key("skimo", "skimo_actor_planner")] == {
+        "value": 0.0,
+        "ci_low": 0.0,
+        "ci_high": 0.0,
+        "budget": 1_000_000,
+        "n_seeds": {"skimo": 5, "skimo_actor_planner": 3},
+    }
+    assert result[P_IMPROVEMENT_KEY]["budget"] == 1_500_000  # unchanged
+    assert result["protocol"]["env_steps_reached"] == {
+        "skimo": [1_500_000] * 5,
+        "spirl": [2_000_000] * 4,
+        "skimo_actor_planner": [1_000_000] * 3,
+    }
 
 
 def test_the_output_is_reproducible_and_leaves_numpy_alone(tmp_path):
@@ -495,7 +514,11 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
         and "seeds: skimo 0-4" in section
     )
     # a maze_success.json from before the training episodes were kept: the evaluations alone
-    before = {key: value for key, value in success.items() if key != P_IMPROVEMENT_TRAINING_KEY}
+    before = {
+        key: value
+        for key, value in success.items()
+        if key in ("skimo", "spirl", P_IMPROVEMENT_KEY, "protocol")
+    }
     for algo in ("skimo", "spirl"):
         before[algo] = {
             budget: {k: v for k, v in cell.items() if k != "training_episodes"}

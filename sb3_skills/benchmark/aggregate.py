@@ -42,10 +42,22 @@ from sb3_skills.experiment.run_folder import best_run, runs_by_key, scan_runs
 # Env steps past a budget at which an evaluation still counts as at it (module docstring): one skill of
 # H = 10 env steps, for up to 10 envs
 BUDGET_SLACK = 100
-P_IMPROVEMENT_KEY = "p_improvement_skimo_vs_spirl"
-P_IMPROVEMENT_TRAINING_KEY = "p_improvement_skimo_vs_spirl_training_episodes"
+# (x, y) pairs whose P(x > y) the aggregate reports: SkiMo against SPiRL (the paper's claim), and SkiMo as
+# its authors' code runs it against the variant with the actor in the plan (which of the two is `skimo`)
+IMPROVEMENT_PAIRS = (("skimo", "spirl"), ("skimo", "skimo_actor_planner"))
+
+
+def p_improvement_key(x: str, y: str, training_episodes: bool = False) -> str:
+    return f"p_improvement_{x}_vs_{y}" + ("_training_episodes" if training_episodes else "")
+
+
+P_IMPROVEMENT_KEY = p_improvement_key("skimo", "spirl")
+P_IMPROVEMENT_TRAINING_KEY = p_improvement_key("skimo", "spirl", training_episodes=True)
 # the keys of maze_success.json that are no algorithm
-RESERVED_KEYS = (P_IMPROVEMENT_KEY, P_IMPROVEMENT_TRAINING_KEY, "protocol")
+RESERVED_KEYS = (
+    *(p_improvement_key(x, y, training) for x, y in IMPROVEMENT_PAIRS for training in (False, True)),
+    "protocol",
+)
 
 
 @dataclass(frozen=True)
@@ -240,25 +252,25 @@ def aggregate(
                 "training_episodes": training[budget],
                 "seeds": cell["seeds"],
             }
-    result[P_IMPROVEMENT_KEY] = _p_improvement(scores, budgets, reps, seed)
-    result[P_IMPROVEMENT_TRAINING_KEY] = _p_improvement(training_scores, budgets, reps, seed)
+    for x, y in IMPROVEMENT_PAIRS:
+        result[p_improvement_key(x, y)] = _p_improvement(scores, x, y, budgets, reps, seed)
+        result[p_improvement_key(x, y, True)] = _p_improvement(training_scores, x, y, budgets, reps, seed)
     result["protocol"] = protocol(curves, budgets, reps, seed, machine)
     return result
 
 
 def _p_improvement(
-    scores: dict[tuple[str, int], np.ndarray], budgets: Sequence[int], reps: int, seed: int
+    scores: dict[tuple[str, int], np.ndarray], x: str, y: str, budgets: Sequence[int], reps: int, seed: int
 ) -> dict[str, Any] | None:
-    """P(SkiMo > SPiRL) at the largest budget where both have runs; None where no budget has both."""
-    both = [b for b in budgets if len(scores.get(("skimo", b), ())) and len(scores.get(("spirl", b), ()))]
+    """P(x > y) at the largest budget where both have runs; None where no budget has both."""
+    both = [b for b in budgets if len(scores.get((x, b), ())) and len(scores.get((y, b), ()))]
     if not both:
         return None
     budget = max(both)
-    x, y = scores["skimo", budget], scores["spirl", budget]
-    value, low, high = probability_of_improvement(x, y, reps, seed)
+    value, low, high = probability_of_improvement(scores[x, budget], scores[y, budget], reps, seed)
     return {
         "value": value, "ci_low": low, "ci_high": high, "budget": budget,
-        "n_seeds": {"skimo": len(x), "spirl": len(y)},
+        "n_seeds": {x: len(scores[x, budget]), y: len(scores[y, budget])},
     }  # fmt: skip
 
 

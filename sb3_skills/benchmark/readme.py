@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from sb3_skills.benchmark.aggregate import P_IMPROVEMENT_KEY, P_IMPROVEMENT_TRAINING_KEY, RESERVED_KEYS
+from sb3_skills.benchmark.aggregate import IMPROVEMENT_PAIRS, RESERVED_KEYS, p_improvement_key
 from sb3_skills.common.errors import UserError
 from sb3_skills.experiment.algos import ALGOS
 
@@ -84,28 +84,34 @@ def success_table(success: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _p_improvement_line(success: dict[str, Any], key: str, protocol: str) -> list[str]:
-    """The sentence of P(SkiMo > SPiRL) on one protocol; none where the JSON predates the key."""
+def _p_improvement_line(success: dict[str, Any], x: str, y: str, training_episodes: bool) -> list[str]:
+    """The sentence of P(x > y) on one protocol; none where the JSON predates the key."""
+    key, protocol = (
+        p_improvement_key(x, y, training_episodes),
+        "training episodes" if training_episodes else "evaluations",
+    )
     if key not in success:
         return []
+    start = f"Probability that a {LABELS.get(x, x)} run beats a {LABELS.get(y, y)} run on the {protocol}"
     p = success[key]
     if not p:
-        sentence = "not computed yet, as no budget has runs of both."
-        return [f"Probability that a SkiMo run beats a SPiRL run on the {protocol} ({RLIABLE_P}): {sentence}"]
+        return [f"{start} ({RLIABLE_P}): not computed yet, as no budget has runs of both."]
     n = p.get("n_seeds", {})
-    sentence = (
-        f"at {_steps(p['budget'])} env steps ({RLIABLE_P}): **{p['value']:.2f}** "
-        f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}] "
-        f"({n.get('skimo', '?')} against {n.get('spirl', '?')} seeds)."
-    )
-    return [f"Probability that a SkiMo run beats a SPiRL run on the {protocol} {sentence}"]
+    return [
+        f"{start} at {_steps(p['budget'])} env steps ({RLIABLE_P}): **{p['value']:.2f}** "
+        f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}] ({n.get(x, '?')} against {n.get(y, '?')} seeds)."
+    ]
 
 
 def protocol_lines(success: dict[str, Any]) -> list[str]:
     protocol = success.get("protocol", {})
     lines = [
-        *_p_improvement_line(success, P_IMPROVEMENT_TRAINING_KEY, "training episodes"),
-        *_p_improvement_line(success, P_IMPROVEMENT_KEY, "evaluations"),
+        *(
+            line
+            for x, y in IMPROVEMENT_PAIRS
+            for training in (True, False)
+            for line in _p_improvement_line(success, x, y, training)
+        ),
     ]
     parts = []
     training = protocol.get("training_episodes")
