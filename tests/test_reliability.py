@@ -25,6 +25,7 @@ from sb3_skills.common.files import AtomicCSVOutputFormat
 from sb3_skills.data import collect_dataset
 from sb3_skills.envs.maze import PointMazeTaskEnv
 from sb3_skills.experiment.algos import ALGOS
+from sb3_skills.experiment.evaluate import evaluate, evaluate_parser
 from sb3_skills.experiment.run_folder import lock_run_folder, run_folder_holder
 from sb3_skills.experiment.train import train, train_parser
 from sb3_skills.skills.checkpoint import save_skills
@@ -545,3 +546,32 @@ def test_a_non_finite_logged_loss_of_any_algorithm_stops_training():
     model.logger.record("train/critic_loss", float("nan"))
     with pytest.raises(NonFiniteError, match="train/critic_loss"):
         callback.on_rollout_start()
+
+
+def test_evaluate_a_skimo_checkpoint_with_its_actor_alone_or_other_planner_settings(tmp_path, capsys):
+    """scripts/evaluate.py --no-planner / --planner-kwargs: what a diagnosis of a SkiMo run needs."""
+    run_dir = _train(
+        tmp_path, "skimo", tmp_path / "logs", 300, "--env", "tests/ShortMaze-v0", "--eval-freq", "-1"
+    )
+    base = [
+        str(run_dir),
+        "--env",
+        "tests/ShortMaze-v0",
+        "--n-episodes",
+        "1",
+        "--picture",
+        str(tmp_path / "e.png"),
+    ]
+    alone = evaluate(evaluate_parser().parse_args([*base, "--no-planner"]))
+    assert alone["episodes"] == 1 and "skimo (actor alone)" in capsys.readouterr().out
+    settings = '{"actor_prior_coef": 1.0, "iterations": 1}'
+    assert evaluate(evaluate_parser().parse_args([*base, "--planner-kwargs", settings]))["episodes"] == 1
+    with pytest.raises(UserError, match=r"Unknown planner settings \['iteration'\]"):
+        evaluate(evaluate_parser().parse_args([*base, "--planner-kwargs", '{"iteration": 1}']))
+    with pytest.raises(UserError, match="must be a JSON object"):
+        evaluate(evaluate_parser().parse_args([*base, "--planner-kwargs", "[1]"]))
+    spirl = _train(
+        tmp_path, "spirl", tmp_path / "logs", 200, "--env", "tests/ShortMaze-v0", "--eval-freq", "-1"
+    )
+    with pytest.raises(UserError, match="are for planning models; spirl has no planner"):
+        evaluate(evaluate_parser().parse_args([str(spirl), "--env", "tests/ShortMaze-v0", "--no-planner"]))

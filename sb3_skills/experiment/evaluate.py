@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 import collections.abc
+import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +23,7 @@ from sb3_skills.experiment.run_folder import BEST_MODEL_FILE, CONFIG_FILE, final
 from sb3_skills.experiment.train import load_model
 from sb3_skills.skills.checkpoint import resolve_device
 from sb3_skills.skills.skill_env import SkillEnv
+from sb3_skills.skimo.planner import PlannerConfig
 
 
 def evaluate_parser() -> argparse.ArgumentParser:
@@ -46,7 +49,42 @@ def evaluate_parser() -> argparse.ArgumentParser:
         "--picture", default=None, help="PNG of the episodes (default: evaluation.png next to the model)"
     )
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default: cpu)")
+    planner = parser.add_argument_group("planning models (skimo and its variants, tdmpc)")
+    planner.add_argument(
+        "--no-planner",
+        action="store_true",
+        help="act with the actor alone, which the planner otherwise refines",
+    )
+    planner.add_argument(
+        "--planner-kwargs",
+        type=json.loads,
+        default=None,
+        metavar="JSON",
+        help="planner settings over the model's, e.g. '{\"actor_prior_coef\": 1.0}' (PlannerConfig fields)",
+    )
     return parser
+
+
+def set_planning(
+    model: BaseAlgorithm, name: str, no_planner: bool, planner_kwargs: dict[str, Any] | None
+) -> None:
+    """Turns the planner of a planning model off, or changes its settings (a one-sentence error for a model
+    without a planner or an unknown setting)."""
+    if not no_planner and planner_kwargs is None:
+        return
+    policy = model.policy
+    if not hasattr(policy, "planner"):
+        raise UserError(f"--no-planner and --planner-kwargs are for planning models; {name} has no planner.")
+    if no_planner:
+        policy.use_planner = False
+    if planner_kwargs is not None:
+        if not isinstance(planner_kwargs, dict):
+            raise UserError(
+                f"--planner-kwargs must be a JSON object of planner settings, got {planner_kwargs!r}."
+            )
+        policy.planner.config = PlannerConfig.from_kwargs(
+            {**dataclasses.asdict(policy.planner.config), **planner_kwargs}
+        )
 
 
 def resolve_model(path: Path, algo: str | None, best: bool) -> tuple[Path, dict[str, Any]]:
@@ -122,6 +160,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     env_id = args.env or config.get("env", DEFAULT_ENV)
     check_env_id(env_id, args.gym_packages)
     model = load_model(spec, model_path, device=str(resolve_device(args.device)))
+    set_planning(model, spec.name, args.no_planner, args.planner_kwargs)
     env = gym.make(env_id)
     if spec.takes_skills:
         env = SkillEnv(env, model.skills)  # type: ignore[attr-defined]
@@ -140,7 +179,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "mean_length": float(np.mean([e["length"] for e in episodes])),
     }
     print(
-        f"{spec.name} {model_path}: success rate {result['success_rate']:.2f} "
+        f"{spec.name}{' (actor alone)' if args.no_planner else ''} {model_path}: "
+        f"success rate {result['success_rate']:.2f} "
         f"({sum(successes)}/{len(episodes)}), "
         f"mean return {result['mean_return']:.2f} +/- {result['std_return']:.2f}, "
         f"mean length {result['mean_length']:.0f} env steps"
