@@ -33,7 +33,7 @@ import os
 import sys
 from pathlib import Path
 
-from sb3_skills.benchmark.grid import DEFAULT_ALGOS, GridConfig, describe, parse_seeds, summary
+from sb3_skills.benchmark.grid import DEFAULT_ALGOS, GridConfig, Job, describe, parse_seeds, summary
 from sb3_skills.benchmark.ray_grid import Grid, RayConfig
 from sb3_skills.benchmark.records import RECORDS_FOLDER
 from sb3_skills.benchmark.stages import read_grid_file, waves
@@ -119,6 +119,10 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def by_run(jobs: list[Job]) -> dict[tuple[str, int], Job]:
+    return {(job.algo, job.seed): job for job in jobs}
+
+
 def main() -> None:
     args = parser().parse_args()
     check_env_id(args.env, args.gym_packages)
@@ -169,15 +173,22 @@ def main() -> None:
                 print(f"wave {number}{then}:")
             print("\n".join(describe(Grid(config, ray_config, stages=wave).plan)))
         return
-    jobs = []
+    jobs: dict[tuple[str, int], Job] = {}  # each run's last job: a later wave's supersedes an earlier one's
     for wave in grid_waves:
-        grid = Grid(config, ray_config, stages=wave)
+        grid = None
         try:
-            jobs += grid.run()
+            grid = Grid(config, ray_config, stages=wave)
+            ran = grid.run()
         except KeyboardInterrupt:
-            print("\n".join(summary(jobs + grid.plan)[0]), file=sys.stderr)
+            stopped = {**jobs, **by_run(grid.plan if grid is not None else [])}
+            print("\n".join(summary(list(stopped.values()))[0]), file=sys.stderr)
             sys.exit(130)
-    lines, ok = summary(jobs)
+        except UserError:
+            if jobs:  # what the waves before this one did, before its one-sentence error
+                print("\n".join(summary(list(jobs.values()))[0]), file=sys.stderr)
+            raise
+        jobs.update(by_run(ran))
+    lines, ok = summary(list(jobs.values()))
     print("\n".join(lines))
     if not ok:
         sys.exit(1)

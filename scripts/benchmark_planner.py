@@ -122,18 +122,18 @@ def hidden_layer_ceiling(rows: int, width: int, device: th.device, clock: Clock)
         th.empty(width, rows, device=device),
         th.empty(width, rows, device=device),
     )
-    layers = max(1, int(2e8 // (rows * width * width)))
+    repeats = max(1, int(2e8 // (rows * width * width)))
 
     def products() -> None:
-        for _ in range(layers):
+        for _ in range(repeats):
             th.addmm(bias, weight, x, out=out)
 
     def hidden_layers() -> None:
-        for _ in range(layers):
+        for _ in range(repeats):
             elu_(th.addmm(bias, weight, x, out=out), scratch)
 
     products(), hidden_layers()
-    gflop = 2 * rows * width * width * layers / 1e9
+    gflop = 2 * rows * width * width * repeats / 1e9
     product_s = min(timings(products, 15, clock)["clock"])
     layer_s = min(timings(hidden_layers, 15, clock)["clock"])
     return {

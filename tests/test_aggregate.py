@@ -12,8 +12,6 @@ from stable_baselines3.common.monitor import ResultsWriter
 
 from sb3_skills.benchmark import readme
 from sb3_skills.benchmark.aggregate import (
-    P_IMPROVEMENT_KEY,
-    P_IMPROVEMENT_TRAINING_KEY,
     RESERVED_KEYS,
     aggregate,
     aggregate_grid,
@@ -36,6 +34,8 @@ from sb3_skills.experiment.run_folder import ABANDONED_FILE, read_run_folder
 
 MAZE = "sb3_skills/PointMaze40-v0"
 RUN = "sb3_skills-PointMaze40-v0"
+P_IMPROVEMENT_KEY = p_improvement_key("skimo", "spirl")
+P_IMPROVEMENT_TRAINING_KEY = p_improvement_key("skimo", "spirl", training_episodes=True)
 REPS = 1_000  # enough for these checks, and fast
 REPO = Path(__file__).resolve().parents[1]
 

@@ -29,7 +29,7 @@ def test_the_stages_of_a_grid_file_and_their_waves(tmp_path):
         write(
             tmp_path / "grid.yml",
             "- {algos: [sac], seeds: 2, n_timesteps: 1000}\n"
-            "- {algos: [spirl, tdmpc], seeds: '0 3-4', n_timesteps: 2.0e+3}\n"
+            "- {algos: [spirl, tdmpc], seeds: '0 3-4', n_timesteps: 2e3}\n"
             "- {algos: [skimo], seeds: [2, 7], n_timesteps: 500}\n"
             "- {algos: [sac], seeds: 3, n_timesteps: 3000}\n",
         ),
@@ -66,10 +66,17 @@ def test_the_stages_of_a_grid_file_and_their_waves(tmp_path):
         ),
         ("- {algos: sac, seeds: 2, n_timesteps: 10}\n", "algos must be a list of algorithm names"),
         ("- {algos: [sac, sac], seeds: 2, n_timesteps: 10}\n", "names an algorithm twice"),
-        ("- {algos: [nope], seeds: 2, n_timesteps: 10}\n", "nope"),
-        ("- {algos: [sac], seeds: 2-x, n_timesteps: 10}\n", "--seeds takes a count"),
+        ("- {algos: [nope], seeds: 2, n_timesteps: 10}\n", "Stage 1 of .*: .*nope"),
+        ("- {algos: [sac], seeds: 2-x, n_timesteps: 10}\n", "Stage 1 of .*: --seeds takes a count"),
         ("- {algos: [sac], seeds: [1, 1], n_timesteps: 10}\n", "must name each seed .* once"),
         ("- {algos: [sac], seeds: 2, n_timesteps: -5}\n", "n_timesteps must be a positive number"),
+        ("- {algos: [sac], seeds: 2, n_timesteps: 1.5e6x}\n", "n_timesteps must be a positive number"),
+        ("- {algos: [sac], seeds: 2, n_timesteps: 1.5}\n", "n_timesteps must be a positive number"),
+        (
+            "- {algos: [sac], seeds: 2, n_timesteps: 2000}\n"
+            "- {algos: [sac, spirl], seeds: 1, n_timesteps: 1000}\n",
+            "Stage 2 of .* runs sac seed 0 to 1000 env steps, less than an earlier stage's 2000",
+        ),
     ],
 )
 def test_a_bad_grid_file_is_one_sentence(tmp_path, text, message):
@@ -93,6 +100,12 @@ def test_a_wave_queues_its_stages_runs_in_the_files_order(tmp_path):
         ("spirl", 1, "resume", 2000),
     ]
     assert plan[2].command[plan[2].command.index("-n") + 1] == "2000"
+    # a run that a later stage had extended goes on to its own budget when an earlier stage finds it
+    make_run(logs, "sac", 2, "checkpoint", n_timesteps=3000)
+    again = Grid(first, stages=[dataclasses.replace(first, seeds=(2,))], out=io.StringIO()).plan
+    assert [(job.action, job.budget) for job in again] == [("resume", 3000)]
+    with pytest.raises(ValueError, match="must have different runs"):
+        Grid(first, stages=[first, first], out=io.StringIO())
 
 
 def test_the_second_wave_extends_the_runs_the_first_made(tmp_path, ray_head):

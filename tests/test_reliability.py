@@ -20,7 +20,7 @@ import yaml
 from stable_baselines3.common.save_util import load_from_pkl
 
 import sb3_skills  # noqa: F401
-from sb3_skills.common.errors import UserError
+from sb3_skills.common.errors import NonFiniteError, UserError, check_finite
 from sb3_skills.common.files import AtomicCSVOutputFormat
 from sb3_skills.data import collect_dataset
 from sb3_skills.envs.maze import PointMazeTaskEnv
@@ -550,28 +550,37 @@ def test_a_non_finite_logged_loss_of_any_algorithm_stops_training():
 
 def test_evaluate_a_skimo_checkpoint_with_its_actor_alone_or_other_planner_settings(tmp_path, capsys):
     """scripts/evaluate.py --no-planner / --planner-kwargs: what a diagnosis of a SkiMo run needs."""
-    run_dir = _train(
-        tmp_path, "skimo", tmp_path / "logs", 300, "--env", "tests/ShortMaze-v0", "--eval-freq", "-1"
-    )
-    base = [
-        str(run_dir),
-        "--env",
-        "tests/ShortMaze-v0",
-        "--n-episodes",
-        "1",
-        "--picture",
-        str(tmp_path / "e.png"),
-    ]
+    env = ["--env", "tests/ShortMaze-v0"]
+    run_dir = _train(tmp_path, "skimo", tmp_path / "logs", 300, *env, "--eval-freq", "-1")
+    base = [str(run_dir), *env, "--n-episodes", "1", "--picture", str(tmp_path / "e.png")]
+    planned = evaluate(evaluate_parser().parse_args(base))
+    assert (
+        planned["planner"]["actor_prior_coef"] == 0.0 and planned["planner"]["iterations"] == 2
+    )  # TINY_SKIMO
     alone = evaluate(evaluate_parser().parse_args([*base, "--no-planner"]))
-    assert alone["episodes"] == 1 and "skimo (actor alone)" in capsys.readouterr().out
+    assert alone["planner"] == "off" and "skimo (actor alone)" in capsys.readouterr().out
     settings = '{"actor_prior_coef": 1.0, "iterations": 1}'
-    assert evaluate(evaluate_parser().parse_args([*base, "--planner-kwargs", settings]))["episodes"] == 1
+    changed = evaluate(evaluate_parser().parse_args([*base, "--planner-kwargs", settings]))["planner"]
+    assert changed == {**planned["planner"], "actor_prior_coef": 1.0, "iterations": 1}
     with pytest.raises(UserError, match=r"Unknown planner settings \['iteration'\]"):
         evaluate(evaluate_parser().parse_args([*base, "--planner-kwargs", '{"iteration": 1}']))
-    with pytest.raises(UserError, match="must be a JSON object"):
-        evaluate(evaluate_parser().parse_args([*base, "--planner-kwargs", "[1]"]))
-    spirl = _train(
-        tmp_path, "spirl", tmp_path / "logs", 200, "--env", "tests/ShortMaze-v0", "--eval-freq", "-1"
-    )
+    for bad, message in [("[1]", "a JSON object of planner settings is needed"), ("{bad", "not JSON")]:
+        with pytest.raises(SystemExit):
+            evaluate_parser().parse_args([*base, "--planner-kwargs", bad])
+        assert message in capsys.readouterr().err
+    spirl = _train(tmp_path, "spirl", tmp_path / "logs", 200, *env, "--eval-freq", "-1")
+    assert "planner" not in evaluate(evaluate_parser().parse_args([str(spirl), *env, "--n-episodes", "1"]))
     with pytest.raises(UserError, match="are for planning models; spirl has no planner"):
-        evaluate(evaluate_parser().parse_args([str(spirl), "--env", "tests/ShortMaze-v0", "--no-planner"]))
+        evaluate(evaluate_parser().parse_args([str(spirl), *env, "--no-planner"]))
+
+
+def test_check_finite_names_the_first_non_finite_value_of_tensors_and_numbers():
+    finite = {"a": th.tensor(1.0), "b": th.zeros(3, dtype=th.int64), "c": th.ones(2, dtype=th.bool)}
+    check_finite(7, **finite, empty=th.empty(0))  # tensors only: checked together
+    check_finite(7, **finite, number=2.5, array=np.ones(2))  # mixed: one by one
+    for values in (
+        {"a": th.tensor(1.0), "b": th.tensor([0.0, float("nan")]), "c": th.tensor(float("inf"))},
+        {"a": 1.0, "b": th.tensor([0.0, float("nan")]), "c": th.tensor(float("inf"))},
+    ):
+        with pytest.raises(NonFiniteError, match="b became nan at env step 7"):
+            check_finite(7, **values)

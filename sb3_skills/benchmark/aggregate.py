@@ -51,11 +51,9 @@ def p_improvement_key(x: str, y: str, training_episodes: bool = False) -> str:
     return f"p_improvement_{x}_vs_{y}" + ("_training_episodes" if training_episodes else "")
 
 
-P_IMPROVEMENT_KEY = p_improvement_key("skimo", "spirl")
-P_IMPROVEMENT_TRAINING_KEY = p_improvement_key("skimo", "spirl", training_episodes=True)
 # the keys of maze_success.json that are no algorithm
 RESERVED_KEYS = (
-    *(p_improvement_key(x, y, training) for x, y in IMPROVEMENT_PAIRS for training in (False, True)),
+    *(p_improvement_key(x, y, training_episodes=t) for x, y in IMPROVEMENT_PAIRS for t in (False, True)),
     "protocol",
 )
 
@@ -254,7 +252,9 @@ def aggregate(
             }
     for x, y in IMPROVEMENT_PAIRS:
         result[p_improvement_key(x, y)] = _p_improvement(scores, x, y, budgets, reps, seed)
-        result[p_improvement_key(x, y, True)] = _p_improvement(training_scores, x, y, budgets, reps, seed)
+        result[p_improvement_key(x, y, training_episodes=True)] = _p_improvement(
+            training_scores, x, y, budgets, reps, seed
+        )
     result["protocol"] = protocol(curves, budgets, reps, seed, machine)
     return result
 

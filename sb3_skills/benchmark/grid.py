@@ -52,7 +52,7 @@ from sb3_skills.experiment.run_folder import (
 
 DEFAULT_ALGOS = tuple(ALGOS)  # the table's order: the most valuable cells first
 LOCK_FILE = ".benchmark.lock"
-GRID_FILE = "grid.yml"  # one entry per invocation: time, command, machine (the aggregation reads the machine)
+GRID_FILE = "grid.yml"  # an entry per invocation (per wave of a grid file): time, command, machine
 RESULTS = ("done", "failed", "lost", "interrupted")  # how a job of the grid can end
 
 
@@ -101,7 +101,7 @@ class Job:
     seed: int
     action: str  # "skip" | "resume" | "extend" | "restart" | "new"
     folder: RunFolder | None = None
-    budget: int | None = None  # the env steps it runs to (None: its config's n_timesteps)
+    budget: int | None = None  # the env steps its run goes to (None: its run's n_timesteps)
     note: str = ""
     command: list[str] = field(default_factory=list)
     result: str = "pending"  # "pending" | "running" | one of RESULTS
@@ -266,7 +266,9 @@ def plan_grid(config: GridConfig) -> list[Job]:
                     note=f"{run.path} died before its first checkpoint; restart in a fresh folder",
                     command=new_run_command(config, algo, seed),
                 )  # fmt: skip
-            job.budget = config.n_timesteps
+            # a run kept as it is goes to its own budget, which a later stage of a grid file may have raised
+            kept = run is not None and run.status != "dead" and not extend
+            job.budget = run.n_timesteps if kept and run is not None else config.n_timesteps
             if run is not None and job.action != "skip":
                 _refuse_if_held(run.path, algo, seed)
             if run is not None and run.status != "dead":

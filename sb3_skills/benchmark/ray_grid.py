@@ -126,11 +126,12 @@ def ray_session(config: RayConfig) -> Iterator[None]:
     if config.address is not None:
         check_address(config.address)
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    # Ray starts its workers at niceness 15, and a run inherits it from its worker: on a machine with other
-    # work the runs then got a third of what a train.py started by hand gets (measured here: 31 % of a core
-    # each beside one process at niceness 0). A local instance's runs get the user's own priority; a
-    # cluster's workers have whatever its nodes were started with (docs/grid_on_ray.md).
-    os.environ.setdefault("RAY_worker_niceness", "0")
+    if config.address is None:
+        # Ray starts its workers at niceness 15, and a run inherits it from its worker: on a machine with
+        # other work the runs then got a third of what a train.py started by hand gets (measured: 31 % of a
+        # core each beside one process at niceness 0). A local instance's runs get the user's priority; a
+        # cluster's workers have whatever its nodes were started with (docs/grid_on_ray.md).
+        os.environ.setdefault("RAY_worker_niceness", "0")
     ray.init(
         address=config.address or "local",  # "local": a new instance, never one found on this machine
         num_cpus=config.num_cpus,
@@ -189,6 +190,10 @@ class Grid:
         self.ray_config = ray_config or RayConfig()
         self.out = out or sys.stdout
         self.plan = [job for stage in stages or [config] for job in plan_grid(stage)]
+        if len({(job.algo, job.seed) for job in self.plan}) < len(self.plan):
+            raise ValueError(
+                "The stages of a wave must have different runs (see sb3_skills.benchmark.stages)."
+            )
         self._processes: dict[str, tuple[str, int]] = {}  # each started run's host and pid
 
     def say(self, text: str) -> None:

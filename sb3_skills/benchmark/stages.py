@@ -10,11 +10,12 @@ first::
     - {algos: [sac, tdmpc], seeds: 3, n_timesteps: 1000000}
     - {algos: [skimo], seeds: 5, n_timesteps: 1500000}           # then the same runs, extended
 
-Stages whose (algo, seed) runs are all different share a *wave*: their runs are queued together, in the
-file's order (within a stage, algorithm by algorithm), and a free core takes the first that waits. A stage
-that continues a run of an earlier stage (the last line above) starts a new wave, planned when the wave
-before it has ended, from the run folders as that wave left them. Run the same command again at every
-start: each wave's plan skips what is done.
+Consecutive stages whose (algo, seed) runs are all different share a *wave*: their runs are queued
+together, in the file's order (within a stage, algorithm by algorithm), and a free core takes the first that
+waits. A stage with a run of the wave so far (the last line above) starts the next wave, planned when the
+whole wave before it has ended, from the run folders as that wave left them. A later stage may only raise a
+run's budget. Run the same command again at every start: each wave's plan skips what is done, and a run
+that a later wave had already extended goes on to its new budget in the first wave that names it.
 """
 
 from __future__ import annotations
@@ -44,24 +45,31 @@ def _stage(entry: Any, number: int, path: Path) -> dict[str, Any]:
         raise UserError(f"{where}: algos must be a list of algorithm names, got {algos!r}.")
     if len(set(algos)) != len(algos):
         raise UserError(f"{where} names an algorithm twice: {' '.join(algos)}.")
-    for algo in algos:
-        get_algo(algo)
     seeds = entry["seeds"]
-    if isinstance(seeds, list):  # explicit seeds
-        if (
-            not seeds
-            or not all(isinstance(seed, int) and seed >= 0 for seed in seeds)
-            or len(set(seeds)) < len(seeds)
-        ):
-            raise UserError(f"{where}: a list of seeds must name each seed (an integer) once, got {seeds!r}.")
-    else:  # a count, or seeds and ranges
-        seeds = parse_seeds(str(seeds).split())
-    budget = entry["n_timesteps"]
-    if isinstance(budget, float) and budget.is_integer():
-        budget = int(budget)  # 1.5e6 in YAML
-    if not isinstance(budget, int) or isinstance(budget, bool) or budget <= 0:
-        raise UserError(f"{where}: n_timesteps must be a positive number of env steps, got {budget!r}.")
-    return {"algos": tuple(algos), "seeds": tuple(seeds), "n_timesteps": budget}
+    try:
+        for algo in algos:
+            get_algo(algo)
+        if not isinstance(seeds, list):  # a count, or seeds and ranges
+            seeds = parse_seeds(str(seeds).split())
+    except UserError as err:
+        raise UserError(f"{where}: {err}") from None
+    if not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds) or len(set(seeds)) < len(seeds):
+        raise UserError(f"{where}: a list of seeds must name each seed (an integer) once, got {seeds!r}.")
+    return {"algos": tuple(algos), "seeds": tuple(seeds), "n_timesteps": _budget(entry["n_timesteps"], where)}
+
+
+def _budget(value: Any, where: str) -> int:
+    """A stage's n_timesteps: an integer, or a whole number in any YAML spelling (PyYAML reads 1.5e6, without
+    a sign in the exponent, as a string)."""
+    try:
+        number = float(value) if isinstance(value, (str, float)) else value
+    except ValueError:
+        number = None
+    if isinstance(number, float) and number.is_integer():
+        number = int(number)
+    if not isinstance(number, int) or isinstance(number, bool) or number <= 0:
+        raise UserError(f"{where}: n_timesteps must be a positive number of env steps, got {value!r}.")
+    return number
 
 
 def read_grid_file(path: Path, base: GridConfig) -> list[GridConfig]:
@@ -75,10 +83,21 @@ def read_grid_file(path: Path, base: GridConfig) -> list[GridConfig]:
         raise UserError(f"The grid file {path} is not valid YAML ({reason}).") from None
     if not isinstance(entries, list) or not entries:
         raise UserError(f"The grid file {path} must be a YAML list of stages (algos, seeds, n_timesteps).")
-    return [
+    stages = [
         dataclasses.replace(base, **_stage(entry, number, path))
         for number, entry in enumerate(entries, start=1)
     ]
+    budgets: dict[tuple[str, int], int] = {}
+    for number, stage in enumerate(stages, start=1):
+        for key in ((algo, seed) for algo in stage.algos for seed in stage.seeds):
+            assert stage.n_timesteps is not None
+            if budgets.get(key, 0) > stage.n_timesteps:
+                raise UserError(
+                    f"Stage {number} of {path} runs {key[0]} seed {key[1]} to {stage.n_timesteps} env steps, "
+                    f"less than an earlier stage's {budgets[key]}: a stage can only extend a run."
+                )
+            budgets[key] = stage.n_timesteps
+    return stages
 
 
 def waves(stages: Sequence[GridConfig]) -> list[list[GridConfig]]:

@@ -57,12 +57,22 @@ def evaluate_parser() -> argparse.ArgumentParser:
     )
     planner.add_argument(
         "--planner-kwargs",
-        type=json.loads,
+        type=_json_object,
         default=None,
         metavar="JSON",
         help="planner settings over the model's, e.g. '{\"actor_prior_coef\": 1.0}' (PlannerConfig fields)",
     )
     return parser
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"not JSON ({err.msg}): {text}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"a JSON object of planner settings is needed, not {text}")
+    return value
 
 
 def set_planning(
@@ -78,10 +88,6 @@ def set_planning(
     if no_planner:
         policy.use_planner = False
     if planner_kwargs is not None:
-        if not isinstance(planner_kwargs, dict):
-            raise UserError(
-                f"--planner-kwargs must be a JSON object of planner settings, got {planner_kwargs!r}."
-            )
         policy.planner.config = PlannerConfig.from_kwargs(
             {**dataclasses.asdict(policy.planner.config), **planner_kwargs}
         )
@@ -178,6 +184,9 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "std_return": float(np.std(returns)),
         "mean_length": float(np.mean([e["length"] for e in episodes])),
     }
+    if hasattr(model.policy, "planner"):  # how a planning model acted: its actor alone, or these settings
+        planner = model.policy.planner.config
+        result["planner"] = dataclasses.asdict(planner) if model.policy.use_planner else "off"
     print(
         f"{spec.name}{' (actor alone)' if args.no_planner else ''} {model_path}: "
         f"success rate {result['success_rate']:.2f} "
