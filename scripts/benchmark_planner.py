@@ -197,6 +197,7 @@ def main() -> None:
         "benchmarks/planner_cuda.json" if device.type == "cuda" else "benchmarks/planner.json"
     )
     th.set_num_threads(args.num_threads)
+    th.set_flush_denormal(True)  # as train.py runs
     clock = Clock(device)
     load_before = os.getloadavg()[0]
     planner_kwargs = args.planner_kwargs

@@ -214,6 +214,9 @@ def _train(args: argparse.Namespace, run_lock: contextlib.ExitStack) -> Path:
     device = str(resolve_device(args.device))
     if args.num_threads > 0:
         th.set_num_threads(args.num_threads)
+    # Subnormal floats (below 1.2e-38), which the updates' backward passes make, cost an x86 core a microcode
+    # assist each: flushed to zero, an update of a SkiMo run at 175k env steps took 163 ms instead of 335 ms
+    th.set_flush_denormal(True)
     if args.eval_freq > 0 and args.eval_episodes < 1:
         raise UserError(f"--eval-episodes must be at least 1, got {args.eval_episodes}.")
 
