@@ -28,10 +28,10 @@ from typing import Any
 from sb3_skills.benchmark.aggregate import (
     BOOTSTRAP_SEED,
     BUDGETS,
-    P_IMPROVEMENT_KEY,
-    P_IMPROVEMENT_TRAINING_KEY,
+    IMPROVEMENT_PAIRS,
     RESERVED_KEYS,
     aggregate_grid,
+    p_improvement_key,
 )
 from sb3_skills.benchmark.records import RECORDS_FOLDER
 from sb3_skills.common.files import atomic_write_bytes
@@ -88,13 +88,14 @@ def main() -> None:
         print(f"{algo:<16} eval.  " + "  ".join(_summary(budget, cell) for budget, cell in cells.items()))
         training = (_summary(budget, cell["training_episodes"]) for budget, cell in cells.items())
         print(f"{'':<16} train. " + "  ".join(training))
-    for name, key in (("eval.", P_IMPROVEMENT_KEY), ("train.", P_IMPROVEMENT_TRAINING_KEY)):
-        p = success[key]
-        if p is not None:
-            print(
-                f"P(skimo > spirl), {name} at {p['budget']} env steps: {p['value']:.2f} "
-                f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}]"
-            )
+    for x, y in IMPROVEMENT_PAIRS:
+        for name, training_episodes in (("eval.", False), ("train.", True)):
+            p = success[p_improvement_key(x, y, training_episodes)]
+            if p is not None:
+                print(
+                    f"P({x} > {y}), {name} at {p['budget']} env steps: {p['value']:.2f} "
+                    f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}]"
+                )
     print(f"wrote {args.out} and {args.curves_out}")
 
 

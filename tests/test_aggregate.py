@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 from pathlib import Path
 
 import numpy as np
@@ -567,3 +568,26 @@ def test_the_committed_readme_matches_the_committed_json():
     text = (REPO / "README.md").read_text()
     section = readme.render(REPO / "benchmarks")
     assert readme.replace_section(text, section) == text, "run python scripts/readme_results.py"
+
+
+def test_the_aggregate_script_runs_on_a_grid_and_prints_both_comparisons(tmp_path):
+    """scripts/aggregate.py itself, end to end (its imports and printing, not only the library)."""
+    import subprocess
+    import sys
+
+    for seed in range(3):
+        for algo, final in (("skimo", 0.8), ("spirl", 0.2), ("skimo_actor_planner", 0.5)):
+            write_run(tmp_path / "grid", algo, seed, [500_000], [final])
+    out, curves_out = tmp_path / "success.json", tmp_path / "curves.json"
+    done = subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "aggregate.py"), "-f", str(tmp_path / "grid"),
+         "--records", "none", "--budgets", "500000", "--reps", "100", "--curve-reps", "50",
+         "--out", str(out), "--curves-out", str(curves_out)],
+        capture_output=True, text=True, check=False, cwd=REPO,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "P(skimo > spirl), eval. at 500000 env steps: 1.00" in done.stdout
+    assert "P(skimo > skimo_actor_planner), eval. at 500000 env steps: 1.00" in done.stdout
+    success = json.loads(out.read_text())
+    assert success["skimo"]["500000"]["iqm"] == pytest.approx(0.8)
+    assert json.loads(curves_out.read_text())["spirl"]["iqm"] == pytest.approx([0.2])

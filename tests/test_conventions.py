@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -23,6 +24,7 @@ from tests.conftest import script_env
 from tests.test_skill_env import tiny_skills
 
 MAZE = "sb3_skills/PointMaze40-v0"
+REPO = Path(__file__).resolve().parents[1]
 TINY_SKIMO = {
     "learning_starts": 50,
     "batch_size": 4,
@@ -154,3 +156,12 @@ def test_a_short_trial_is_not_dominated_by_its_evaluation(tmp_path):
 
 def test_the_package_still_exports_its_public_names():
     assert {"SkiMo", "SPiRL", "SkillEnv", "load_skills", "PointMazeTaskEnv"} <= set(sb3_skills.__all__)
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in (REPO / "scripts").glob("*.py")))
+def test_every_script_imports_what_it_uses(script):
+    """Each script's module level (its imports from the package, which a rename can break without any
+    library test noticing) runs; ``main`` is not called."""
+    import runpy
+
+    runpy.run_path(str(REPO / "scripts" / script), run_name="not_main")
