@@ -52,7 +52,7 @@ from torch.utils.flop_counter import FlopCounterMode
 import sb3_skills  # noqa: F401  (registers the env)
 from sb3_skills.benchmark.machine import machine_description
 from sb3_skills.common.errors import UserError
-from sb3_skills.experiment.cli import run_main
+from sb3_skills.experiment.cli import configure_torch, run_main
 from sb3_skills.skills import SkillEnv, load_skills
 from sb3_skills.skimo import SkiMo
 from sb3_skills.skimo.planner import PlannerConfig
@@ -196,8 +196,7 @@ def main() -> None:
     out = args.out or Path(
         "benchmarks/planner_cuda.json" if device.type == "cuda" else "benchmarks/planner.json"
     )
-    th.set_num_threads(args.num_threads)
-    th.set_flush_denormal(True)  # as train.py runs
+    configure_torch(args.num_threads)  # as train.py runs
     clock = Clock(device)
     load_before = os.getloadavg()[0]
     planner_kwargs = args.planner_kwargs

@@ -17,7 +17,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from sb3_skills.common.errors import UserError
 from sb3_skills.envs.picture import draw_task
 from sb3_skills.experiment.algos import ALGOS, get_algo
-from sb3_skills.experiment.cli import run_main
+from sb3_skills.experiment.cli import add_num_threads_argument, configure_torch, run_main
 from sb3_skills.experiment.envs import DEFAULT_ENV, add_env_arguments, check_env_id, load_algo_skills
 from sb3_skills.experiment.run_folder import BEST_MODEL_FILE, CONFIG_FILE, final_model_path, read_yaml
 from sb3_skills.experiment.train import load_model
@@ -49,6 +49,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
         "--picture", default=None, help="PNG of the episodes (default: evaluation.png next to the model)"
     )
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default: cpu)")
+    add_num_threads_argument(parser)
     planner = parser.add_argument_group("planning models (skimo and its variants, tdmpc)")
     planner.add_argument(
         "--no-planner",
@@ -162,6 +163,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     if args.n_episodes < 1:
         raise UserError(f"--n-episodes must be at least 1, got {args.n_episodes}.")
     model_path, config = resolve_model(Path(args.path), args.algo, args.best)
+    configure_torch(args.num_threads)
     spec = get_algo(args.algo or config["algo"])
     env_id = args.env or config.get("env", DEFAULT_ENV)
     check_env_id(env_id, args.gym_packages)

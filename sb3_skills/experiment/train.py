@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -35,7 +34,7 @@ from sb3_skills.experiment.callbacks import (
     FiniteCheckCallback,
     save_model_atomic,
 )
-from sb3_skills.experiment.cli import run_main
+from sb3_skills.experiment.cli import add_num_threads_argument, configure_torch, run_main
 from sb3_skills.experiment.envs import add_env_arguments, check_env_id, load_algo_skills, make_env
 from sb3_skills.experiment.hyperparams import parse_params, prepare_hyperparameters, read_config
 from sb3_skills.experiment.resume import check_run_folder, resumed_args
@@ -155,13 +154,7 @@ def train_parser() -> argparse.ArgumentParser:
         default=None,
         help="skill checkpoint for skill algorithms (default: the shipped one of the algorithm)",
     )
-    parser.add_argument(
-        "--num-threads",
-        type=int,
-        default=1,
-        help="PyTorch CPU threads; <= 0 keeps torch's default (default: 1, the fastest for these small "
-        "networks on a busy 2-core machine)",
-    )
+    add_num_threads_argument(parser)
     parser.add_argument("--verbose", type=int, default=1, help="0: quiet, 1: logs (default: 1)")
     return parser
 
@@ -212,11 +205,7 @@ def _train(args: argparse.Namespace, run_lock: contextlib.ExitStack) -> Path:
     spec = get_algo(args.algo)
     check_env_id(args.env, args.gym_packages)
     device = str(resolve_device(args.device))
-    if args.num_threads > 0:
-        th.set_num_threads(args.num_threads)
-    # Subnormal floats (below 1.2e-38), which the updates' backward passes make, cost an x86 core a microcode
-    # assist each: flushed to zero, an update of a SkiMo run at 175k env steps took 163 ms instead of 335 ms
-    th.set_flush_denormal(True)
+    configure_torch(args.num_threads)
     if args.eval_freq > 0 and args.eval_episodes < 1:
         raise UserError(f"--eval-episodes must be at least 1, got {args.eval_episodes}.")
 
