@@ -33,7 +33,15 @@ import os
 import sys
 from pathlib import Path
 
-from sb3_skills.benchmark.grid import DEFAULT_ALGOS, GridConfig, Job, describe, parse_seeds, summary
+from sb3_skills.benchmark.grid import (
+    DEFAULT_ALGOS,
+    GridConfig,
+    Job,
+    describe,
+    parse_seeds,
+    plan_grid,
+    summary,
+)
 from sb3_skills.benchmark.ray_grid import Grid, RayConfig
 from sb3_skills.benchmark.records import RECORDS_FOLDER
 from sb3_skills.benchmark.stages import read_grid_file, waves
@@ -171,7 +179,7 @@ def main() -> None:
             if len(grid_waves) > 1:
                 then = " (planned again when the wave before it ends)" if number > 1 else ""
                 print(f"wave {number}{then}:")
-            print("\n".join(describe(Grid(config, ray_config, stages=wave).plan)))
+            print("\n".join(describe([job for stage in wave for job in plan_grid(stage, refuse_held=False)])))
         return
     jobs: dict[tuple[str, int], Job] = {}  # each run's last job: a later wave's supersedes an earlier one's
     for wave in grid_waves:

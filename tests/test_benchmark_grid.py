@@ -198,7 +198,8 @@ def test_the_grid_leaves_alone_the_run_folders_being_written(tmp_path):
     first_stretch = make_run(logs, "sac", 1, "dead")  # no checkpoint yet: it looks dead
     done = make_run(logs, "sac", 2, "done")
     config = grid_config(logs, seeds=range(3))
-    holder = re.escape(f"pid {os.getpid()} on {socket.gethostname()}")
+    this_process = f"pid {os.getpid()} on {socket.gethostname()}"
+    holder = re.escape(this_process)
     for folder, seed in ((checkpoint, 0), (first_stretch, 1)):
         with lock_run_folder(folder), pytest.raises(UserError) as err:
             plan_grid(config)
@@ -207,6 +208,13 @@ def test_the_grid_leaves_alone_the_run_folders_being_written(tmp_path):
             "wait for that run to end, or end it, before running the grid.",
             str(err.value),
         )
+        with lock_run_folder(folder):  # a dry run shows the plan, and says which folder is held
+            jobs = {job.seed: job for job in plan_grid(config, refuse_held=False)}
+        assert [job.action for job in jobs.values()] == ["resume", "restart", "skip"]
+        assert jobs[seed].note.endswith(
+            f"[{folder} is being written by {this_process} now: the grid refuses to start until it ends]"
+        )
+        assert "being written" not in jobs[2].note
     with lock_run_folder(done):  # to be skipped, not touched
         assert [job.action for job in plan_grid(config)] == ["resume", "restart", "skip"]
     # a record whose run folder, on this machine, is in its first stretch: not started again beside it

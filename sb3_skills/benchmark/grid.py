@@ -171,17 +171,23 @@ def _differences(config: GridConfig, run: RunFolder, extending: bool) -> list[st
     return [f"{key} {found[key]!r} (not {wanted[key]!r})" for key in wanted if found.get(key) != wanted[key]]
 
 
-def _refuse_if_held(folder: Path, algo: str, seed: int) -> None:
-    """A run folder that another process is writing is not the grid's to continue, restart or duplicate."""
+def _check_not_held(folder: Path, algo: str, seed: int, refuse: bool) -> str:
+    """A run folder that another process is writing is not the grid's to continue, restart or duplicate: a
+    one-sentence error, or with ``refuse`` false (a dry run) a note for the plan; "" if none holds it."""
     holder = run_folder_holder(folder)
-    if holder is not None:
+    if holder is None:
+        return ""
+    if refuse:
         raise UserError(
             f"The run folder {folder} of {algo} seed {seed} is being written by {holder}; wait for that run "
             "to end, or end it, before running the grid."
         )
+    return f" [{folder} is being written by {holder} now: the grid refuses to start until it ends]"
 
 
-def _recorded_job(config: GridConfig, algo: str, seed: int, path: Path, record: dict[str, Any]) -> Job:
+def _recorded_job(
+    config: GridConfig, algo: str, seed: int, path: Path, record: dict[str, Any], refuse_held: bool
+) -> Job:
     """The job of an (algo, seed) with a committed record but no run folder here."""
     reached = env_steps_reached(record)
     budget = config.n_timesteps if config.n_timesteps is not None else record["n_timesteps"]
@@ -213,12 +219,13 @@ def _recorded_job(config: GridConfig, algo: str, seed: int, path: Path, record: 
             f"machine: continue it with -f {source.path.parent.parent}",
         )  # fmt: skip
     else:
+        held = ""
         if source is not None:  # it looks dead, but may not have reached its first checkpoint yet
-            _refuse_if_held(source.path, algo, seed)
+            held = _check_not_held(source.path, algo, seed, refuse_held)
         job = Job(
             algo, seed, "new", command=new_run_command(config, algo, seed),
             note=f"its record {path} stops at {reached} env steps, and no checkpoint of it is here: a new "
-                 "run",
+                 f"run{held}",
         )  # fmt: skip
     differences = _differences(config, as_run, job.action == "new")
     if differences:
@@ -226,9 +233,10 @@ def _recorded_job(config: GridConfig, algo: str, seed: int, path: Path, record: 
     return job
 
 
-def plan_grid(config: GridConfig) -> list[Job]:
+def plan_grid(config: GridConfig, refuse_held: bool = True) -> list[Job]:
     """What to do for every (algo, seed), from the run folders already in ``config.log_folder`` and the
-    records in ``config.records``."""
+    records in ``config.records``; a run folder that another process is writing is an error, or with
+    ``refuse_held`` false (``--dry-run``) a note on its job."""
     groups = runs_by_key(scan_runs(config.log_folder, config.env))
     records = load_records(config.records, config.env) if config.records is not None else {}
     jobs = []
@@ -238,7 +246,7 @@ def plan_grid(config: GridConfig) -> list[Job]:
             run = best_run(found)
             extend = run is not None and _extends(config, run)
             if run is None and (algo, seed) in records:
-                jobs.append(_recorded_job(config, algo, seed, *records[algo, seed]))
+                jobs.append(_recorded_job(config, algo, seed, *records[algo, seed], refuse_held))
                 jobs[-1].budget = config.n_timesteps
                 continue
             if run is None:
@@ -270,7 +278,7 @@ def plan_grid(config: GridConfig) -> list[Job]:
             kept = run is not None and run.status != "dead" and not extend
             job.budget = run.n_timesteps if kept and run is not None else config.n_timesteps
             if run is not None and job.action != "skip":
-                _refuse_if_held(run.path, algo, seed)
+                job.note += _check_not_held(run.path, algo, seed, refuse_held)
             if run is not None and run.status != "dead":
                 differences = _differences(config, run, extend and job.action != "skip")
                 if differences:
