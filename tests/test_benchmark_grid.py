@@ -29,6 +29,7 @@ from sb3_skills.benchmark.grid import (
 )
 from sb3_skills.benchmark.ray_grid import Grid, RayConfig
 from sb3_skills.benchmark.records import read_record, record_path, update_record
+from sb3_skills.benchmark.training_episodes import record_entry
 from sb3_skills.common.errors import UserError
 from sb3_skills.experiment.callbacks import RESUME_FILE
 from sb3_skills.experiment.run_folder import lock_run_folder, new_run_folder
@@ -138,8 +139,11 @@ def test_a_larger_budget_extends_the_runs_of_a_smaller_one(tmp_path):
     assert "-n" not in unbudgeted[1].command and "n_timesteps" not in unbudgeted[3].note
 
 
-def make_record(records: Path, algo: str, seed: int, reached: int, n_timesteps: int, finished: bool) -> Path:
-    """A committed run record of a run folder that is not here, evaluated every 500 env steps."""
+def make_record(
+    records: Path, algo: str, seed: int, reached: int, n_timesteps: int, finished: bool, training: bool = True
+) -> Path:
+    """A committed run record of a run folder that is not here, evaluated every 500 env steps, with a training
+    episode every 100 (``training`` false: as the records made before they were kept)."""
     steps = list(range(500, reached + 1, 500))
     args = {"eval_freq": 50_000, "eval_episodes": 10, "hyperparams": []}
     record = {
@@ -149,6 +153,8 @@ def make_record(records: Path, algo: str, seed: int, reached: int, n_timesteps: 
             "env_steps": steps, "successes": ["0" * 10] * len(steps), "mean_return": [0.0] * len(steps)
         },
     }  # fmt: skip
+    if training:
+        record["training_episodes"] = record_entry(range(100, reached + 1, 100), [False] * (reached // 100))
     assert update_record(records, record)
     return record_path(records, algo, MAZE, seed)
 
@@ -181,6 +187,44 @@ def test_a_grid_skips_what_its_records_already_hold(tmp_path):
     partial.write_text(json.dumps({**record, "source": str(elsewhere)}))
     there = plan_grid(config)[1]
     assert there.action == "skip" and f"continue it with -f {tmp_path / 'other_logs'}" in there.note
+
+
+def test_a_record_made_before_the_training_episodes_is_run_again_and_replaced_once_finished(tmp_path):
+    logs, records = tmp_path / "logs", tmp_path / "runs"
+    old = make_record(records, "sac", 0, 1000, 1000, finished=True, training=False)
+    config = grid_config(logs, seeds=(0,), records=records)
+    job = plan_grid(config)[0]
+    assert job.action == "new" and "--seed" in job.command
+    assert f"its record {old} predates the training episodes: a new run" in job.note
+    for shorter in (
+        dataclasses.replace(config, n_timesteps=500),
+        dataclasses.replace(config, n_timesteps=None),
+    ):
+        job = plan_grid(shorter)[0]  # a run to 500, or to the config's budget, might never replace it
+        assert job.action == "skip" and "a grid to 1000 env steps or more runs it again" in job.note
+    before = read_record(old)
+    evaluations = before["evaluations"]
+    rerun = {
+        **before,
+        "evaluations": {
+            **evaluations,
+            "env_steps": [*evaluations["env_steps"][:-1], 997],
+        },  # before the old one's
+        "training_episodes": record_entry([100, 200], [False, True]),
+        "source": str(logs / "sac" / "rerun"),
+    }
+    past_the_end = {**rerun, "evaluations": {**evaluations, "env_steps": [500, 1003]}, "finished": False}
+    assert not update_record(records, past_the_end)  # its last evaluation, still running: the old one stands
+    assert update_record(records, rerun) and read_record(old) == rerun  # finished, a few env steps short
+    assert plan_grid(config)[0].action == "skip"
+    # the grid writes a run's record at its last evaluation, then when it ends: the end replaces it
+    assert not update_record(records, past_the_end) and read_record(old) == rerun
+    assert update_record(records, {**past_the_end, "seed": 1})
+    path = record_path(records, "sac", MAZE, 1)
+    assert (
+        update_record(records, {**past_the_end, "seed": 1, "finished": True})
+        and read_record(path)["finished"]
+    )
 
 
 def test_one_grid_at_a_time_per_folder(tmp_path):

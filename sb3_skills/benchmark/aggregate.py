@@ -29,6 +29,7 @@ from sb3_skills.benchmark.records import (
     configuration_differences,
     env_steps_reached,
     load_records,
+    progress,
     record_of_run,
     supersedes,
     update_record,
@@ -125,11 +126,12 @@ def _gather(
         path, old = committed.get(key, (None, None))
         if key in live and old is not None and not supersedes(live[key], old, path):
             source, reached = live[key]["source"], env_steps_reached(live[key])
-            why = (
-                f"got further than {source} ({reached})"
-                if env_steps_reached(old) > reached
-                else f"has the training episodes that {source} lacks"
-            )
+            if progress(old) > progress(live[key]):
+                why = f"got further than {source} ({reached})"
+            elif old["finished"] and not live[key]["finished"]:
+                why = f"is of a finished run, and {source} has not finished"
+            else:
+                why = f"has the training episodes that {source} lacks"
             notes.append(
                 f"{algo} seed {seed}: the record {path} ({env_steps_reached(old)} env steps) {why}; using it"
             )

@@ -12,8 +12,10 @@ be resumed:
   with :data:`ABANDONED_FILE`, and from then on ignored by the grid and by the aggregation;
 - with a records folder (:mod:`sb3_skills.benchmark.records`), an (algo, seed) with no run folder here whose
   record reaches the grid's budget is skipped: it was run elsewhere, and its record counts (one whose run
-  folder is in another log folder of this machine is left to that folder's grid). Each run's record is
-  written there at every progress report, when the run ends and when the grid is interrupted.
+  folder is in another log folder of this machine is left to that folder's grid). A record made before the
+  training episodes were kept is run again by a grid to its budget or more (``-n``), and the new record
+  replaces it once finished. Each run's record is written there at every progress report, when the run ends
+  and when the grid is interrupted.
 
 Each run's stdout and stderr go to ``LOG_FOLDER/ALGO/seed_<S>.log`` (appended, one header per attempt),
 next to its run folders: the folder of a new run is only known once train.py has made it.
@@ -207,10 +209,23 @@ def _recorded_job(
     source = read_run_folder(Path(record["source"])) if record.get("source") else None
     if source is not None and (source.algo, source.seed, source.env) != (algo, seed, record["env"]):
         source = None  # another run in a folder of that name
-    if finished_at_budget or reached >= budget:
+    # a record made before the training episodes were kept is run again, to its budget or further, so that
+    # the new run's record, once finished, replaces it (records.supersedes) and the cell has both protocols
+    rerun = (
+        "training_episodes" not in record
+        and config.n_timesteps is not None
+        and record["n_timesteps"] is not None
+        and config.n_timesteps >= record["n_timesteps"]
+    )
+    if (finished_at_budget or reached >= budget) and not rerun:
         job = Job(
             algo, seed, "skip", note=f"recorded in {path} ({reached} env steps; its run folder is elsewhere)"
         )
+        if "training_episodes" not in record:
+            job.note += (
+                f"; it predates the training episodes: a grid to {record['n_timesteps']} env steps or more "
+                "runs it again with them"
+            )
     elif source is not None and source.status != "dead":  # a grid on another log folder of this machine
         job = Job(
             algo, seed, "skip",
@@ -222,11 +237,13 @@ def _recorded_job(
         held = ""
         if source is not None:  # it looks dead, but may not have reached its first checkpoint yet
             held = _check_not_held(source.path, algo, seed, refuse_held)
-        job = Job(
-            algo, seed, "new", command=new_run_command(config, algo, seed),
-            note=f"its record {path} stops at {reached} env steps, and no checkpoint of it is here: a new "
-                 f"run{held}",
-        )  # fmt: skip
+        why = (
+            f"its record {path} predates the training episodes: a new run, whose record replaces it once "
+            "finished"
+            if rerun
+            else f"its record {path} stops at {reached} env steps, and no checkpoint of it is here: a new run"
+        )
+        job = Job(algo, seed, "new", command=new_run_command(config, algo, seed), note=why + held)
     differences = _differences(config, as_run, job.action == "new")
     if differences:
         job.note += f" (it was run with {', '.join(differences)})"

@@ -166,6 +166,16 @@ def env_steps_reached(record: dict[str, Any]) -> int:
     return max(record["evaluations"]["env_steps"], default=0)
 
 
+def progress(record: dict[str, Any]) -> int:
+    """How far the record's run got, in env steps: its last evaluation, but at most its budget (two runs to
+    one budget evaluate last a few env steps apart, past it, as the last skill's steps run out), and its
+    budget once it has finished."""
+    budget = record["n_timesteps"]
+    if budget is None:
+        return env_steps_reached(record)
+    return int(budget) if record["finished"] else min(env_steps_reached(record), int(budget))
+
+
 def configuration_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
     """What differs between two records' configurations (:data:`CONFIGURATION`), as ``"key a (not b)"``."""
     differences = []
@@ -183,19 +193,21 @@ def configuration_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]
 
 def supersedes(record: dict[str, Any], committed: dict[str, Any], committed_path: Path) -> bool:
     """Whether a run folder's ``record`` replaces the ``committed`` one of its (algo, seed): when it got
-    further, or as far without losing the training episodes (so recording a run folder again adds them to a
-    record made before they were kept). Runs of other configurations are an error: their curves do not belong
-    to one grid."""
+    further (:func:`progress`), or as far without losing the end of the run or the training episodes (so a
+    run recorded again, or run again to the same budget and finished, adds them to a record made before they
+    were kept). Runs of other configurations are an error: their curves do not belong to one grid."""
     differences = configuration_differences(record, committed)
     if differences:
         raise UserError(
             f"{record['source']} differs from its committed record {committed_path} in "
             f"{', '.join(differences)}; delete the record to replace it, or pass --records none."
         )
-    reached, committed_reached = env_steps_reached(record), env_steps_reached(committed)
+    reached, committed_reached = progress(record), progress(committed)
     if reached != committed_reached:
         return reached > committed_reached
-    return "training_episodes" in record or "training_episodes" not in committed
+    loses_end = committed["finished"] and not record["finished"]
+    loses_training = "training_episodes" in committed and "training_episodes" not in record
+    return not (loses_end or loses_training)
 
 
 @contextlib.contextmanager
