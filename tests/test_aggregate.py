@@ -453,6 +453,35 @@ def test_the_records_folder_is_committed_not_ignored():
     assert done.returncode == 1, f"git ignores {probe.parent}: fix .gitignore"
 
 
+def test_every_committed_record_is_of_its_algorithms_shipped_configuration():
+    """A row of the README is what ``--algo NAME`` runs today: a record made under another configuration of
+    its algorithm (a changed default, an entry renamed, skills trained again) must be moved or run again."""
+    from sb3_skills.experiment.algos import get_algo, merge_hyperparams
+    from sb3_skills.experiment.hyperparams import read_config
+    from sb3_skills.experiment.run_folder import weights_sha256
+    from sb3_skills.skills.checkpoint import load_skills
+
+    paths = sorted((REPO / RECORDS_FOLDER).glob("*/*.json"))
+    assert paths, "no committed records"
+    sha_of: dict[Path, str] = {}
+    for path in paths:
+        record = json.loads(path.read_text())
+        spec = get_algo(record["algo"])
+        assert path.parent.name == spec.name, f"{path} is a record of {spec.name}"
+        shipped = merge_hyperparams(read_config(spec.config_path(), record["env"]), spec.kwargs)
+        shipped.pop("n_timesteps", None)
+        assert record["hyperparams"] == shipped, f"{path} is not of {spec.config_path().name} + its kwargs"
+        assert record["args"]["hyperparams"] == [], f"{path} was run with -params"
+        if spec.uses_skill_env:
+            skills_path = spec.default_skills_path()
+            assert record["skills"] == skills_path.name, path
+            if record["skills_sha256"] is None:
+                continue  # recorded before the digest was kept
+            if skills_path not in sha_of:
+                sha_of[skills_path] = weights_sha256(load_skills(skills_path))
+            assert record["skills_sha256"] == sha_of[skills_path], f"{path}: the shipped skills changed since"
+
+
 def test_the_readme_section_comes_from_the_json(tmp_path):
     import json
 
