@@ -15,7 +15,7 @@ from pathlib import Path
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_skills.data import DEFAULT_DATASET_ID, load_dataset_sampler
-from sb3_skills.experiment.cli import run_main
+from sb3_skills.experiment.cli import add_num_threads_argument, configure_torch, run_main
 from sb3_skills.skills.checkpoint import resolve_device
 from sb3_skills.skills.model import SkillConfig, SkillModel
 from sb3_skills.skills.pretrain import pretrain
@@ -43,6 +43,7 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     parser.add_argument("--seed", type=int, default=0, help="seeds the networks and the window sampling")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto")
+    add_num_threads_argument(parser)
     parser.add_argument(
         "--out", type=Path, help="checkpoint (default: pretrained/METHOD[_no_joint].safetensors)"
     )
@@ -62,6 +63,7 @@ def main() -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args()
 
+    configure_torch(args.num_threads)
     device = resolve_device(args.device)
     name = args.method + ("_no_joint" if args.no_joint else "")
     out = args.out or Path("pretrained") / f"{name}.safetensors"
