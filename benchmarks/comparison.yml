@@ -4,18 +4,19 @@
 # then commit benchmarks/runs/ (the run records) as they grow. Runs with committed records that reach their
 # budget are skipped, except those recorded before the training episodes were kept (the grid runs them again).
 
-# SkiMo as its authors' code runs it, against the variant with the actor in the plan: 3 seeds each to 0.5M,
-# a seed of both at a time
-- {algos: [skimo, skimo_actor_planner], seeds: [0], n_timesteps: 500000}
-- {algos: [skimo, skimo_actor_planner], seeds: [1], n_timesteps: 500000}
-- {algos: [skimo, skimo_actor_planner], seeds: [2], n_timesteps: 500000}
+# SkiMo against SkiMo with its authors' settings, 3 seeds each to 0.5M, a seed of both at a time: the
+# evidence for skimo.yml's deviations from that code (docs/deviations.md)
+- {algos: [skimo, skimo_authors], seeds: [0], n_timesteps: 500000}
+- {algos: [skimo, skimo_authors], seeds: [1], n_timesteps: 500000}
+- {algos: [skimo, skimo_authors], seeds: [2], n_timesteps: 500000}
 # SPiRL's and SkillSAC's records predate the training episodes: run again (about 4 h of a core in all, in
 # runs of 0.3-0.7 h), on the core the 0.5M comparison leaves free while its last run ends
 - {algos: [spirl], seeds: 5, n_timesteps: 2000000}
 - {algos: [skill_sac], seeds: 3, n_timesteps: 1000000}
-# SkiMo's five seeds to 1M, the ablations and the baselines (one wave: different runs)
+# SkiMo's five seeds to 1M, the ablations and the baselines, and the authors' settings to 1M, where the paper
+# reports 0.57 for them (one wave: different runs)
 - {algos: [skimo], seeds: 5, n_timesteps: 1000000}
-- {algos: [skimo_actor_planner, skimo_no_cem, skimo_no_joint, sac], seeds: 3, n_timesteps: 1000000}
+- {algos: [skimo_no_cem, skimo_no_joint, sac, skimo_authors], seeds: 3, n_timesteps: 1000000}
 # Flat TD-MPC plans at every env step (about 76 ms a decision at SkiMo's sizes on the 2-core reference
 # machine, so about 4.5 h per 200k env steps): the largest budget this machine affords for three seeds.
 - {algos: [tdmpc], seeds: 3, n_timesteps: 200000}

@@ -11,8 +11,8 @@ benchmarks/maze_success.json: for each algorithm and budget (env steps, "500000"
 ``ci_low``, ``ci_high``, ``n_seeds`` (and ``seeds``) of the deterministic evaluations, and the same of the
 training episodes (the SkiMo paper's protocol, for the runs recorded with them) under ``training_episodes``;
 ``p_improvement_skimo_vs_spirl`` (``value``, its interval, the ``budget``: the largest where both have runs)
-and ``p_improvement_skimo_vs_spirl_training_episodes``, the same of SkiMo against its planner variant
-(``p_improvement_skimo_vs_skimo_actor_planner[_training_episodes]``); ``protocol``.
+and ``p_improvement_skimo_vs_spirl_training_episodes``, the same of SkiMo against SkiMo with its
+authors' settings (``p_improvement_skimo_vs_skimo_authors[_training_episodes]``); ``protocol``.
 benchmarks/maze_curves.json: the IQM and interval against env steps (of the training episodes under
 ``training_episodes``), which scripts/plot.py draws. Partial grids aggregate too: a run counts at the
 budgets it has reached. The bootstrap is seeded, so the same runs give the same file.

@@ -20,11 +20,12 @@ written to benchmarks/planner.json (benchmarks/planner_cuda.json with ``--device
   1 -> 10), from the per-horizon decision costs, the update cost and the measured env and warm-up cost per
   step.
 
-The planner settings are ``--planner-kwargs`` (:class:`~sb3_skills.skimo.planner.PlannerConfig` fields over
-its defaults); the default is SkiMo's authors' planner: the value without the actor's log-likelihood, samples
-from the warm-start mean and std 2 (the actor trajectories still mixed into the candidates) and TD-MPC's
-exploration noise. Each of ``--variants`` (default: the actor-in-the-plan settings) is measured too, under
-``variants``.
+The hyperparameters are those of ``--algo`` (default ``skimo``: its config file with the registry's kwargs,
+as ``scripts/train.py --algo skimo`` runs it), its planner fields overridden by ``--planner-kwargs``
+(:class:`~sb3_skills.skimo.planner.PlannerConfig` fields as JSON). The planner of each of ``--variants``
+(default ``skimo_authors``, SkiMo's code's settings: the value without the actor's log-likelihood, samples
+from the warm-start mean at std 2, TD-MPC's exploration noise), with the same ``--planner-kwargs``, is
+measured too, under ``variants``; its ``estimated_minutes_per_1m_env_steps`` counts ``--algo``'s update cost.
 
 On CPU with one torch thread (``--num-threads``, default 1) times are the process's CPU time: on a machine
 shared with other jobs that is what the run costs a core of its own (wall-clock times, which count the other
@@ -52,16 +53,29 @@ from torch.utils.flop_counter import FlopCounterMode
 import sb3_skills  # noqa: F401  (registers the env)
 from sb3_skills.benchmark.machine import machine_description
 from sb3_skills.common.errors import UserError
+from sb3_skills.experiment.algos import get_algo
 from sb3_skills.experiment.cli import configure_torch, run_main
+from sb3_skills.experiment.hyperparams import algo_hyperparams, prepare_hyperparameters
 from sb3_skills.skills import SkillEnv, load_skills
 from sb3_skills.skimo import SkiMo
 from sb3_skills.skimo.planner import PlannerConfig
 from sb3_skills.skimo.world_model import elu_
 
-SKIMO_PLANNER = {"actor_prior_coef": 0.0, "init_from_actor": False, "exploration_noise": True}
-VARIANTS = {
-    "actor_in_the_plan": {"actor_prior_coef": 1.0, "init_from_actor": True, "exploration_noise": False}
-}
+ENV_ID = "sb3_skills/PointMaze40-v0"
+# Constructor arguments that the benchmark sets itself: it times decisions and updates, not a whole run
+NOT_TAKEN = ("learning_starts", "planner_kwargs")
+
+
+def algo_settings(name: str) -> tuple[dict[str, Any], Path]:
+    """The constructor keywords ``--algo name`` trains SkiMo with on the maze and its skill checkpoint; a
+    one-sentence error for an entry that does not plan in skill space."""
+    spec = get_algo(name)
+    if spec.algo_class is not SkiMo or spec.skill_method != "skimo":
+        raise UserError(f"{name} is not SkiMo on its skills; choose an algorithm that plans in skill space.")
+    _, kwargs = prepare_hyperparameters(spec, algo_hyperparams(spec, ENV_ID))
+    if not kwargs.get("use_planner", True):
+        raise UserError(f"{name} acts with its actor and never plans; choose an algorithm that plans.")
+    return kwargs, spec.default_skills_path()
 
 
 class Clock:
@@ -165,21 +179,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--skills", default=None, help="SkiMo skill checkpoint (default: the shipped one)")
+    parser.add_argument("--skills", default=None, help="skill checkpoint (default: --algo's shipped one)")
     parser.add_argument("--num-threads", "--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--device", default="cpu", help="torch device of the world model and the planner")
+    parser.add_argument("--algo", default="skimo", help="whose hyperparameters (default: skimo)")
     parser.add_argument(
         "--planner-kwargs",
         type=json.loads,
-        default=SKIMO_PLANNER,
-        help=f"PlannerConfig fields as JSON (default: {json.dumps(SKIMO_PLANNER)})",
+        default={},
+        help="PlannerConfig fields as JSON, over those of --algo",
     )
     parser.add_argument(
         "--variants",
-        type=json.loads,
-        default=VARIANTS,
-        help="more planner settings to measure, as JSON {name: PlannerConfig fields} (default: "
-        f"{json.dumps(VARIANTS)})",
+        nargs="*",
+        default=["skimo_authors"],
+        help="algorithms whose planners are measured too (default: skimo_authors)",
     )
     parser.add_argument("--decisions", type=int, default=20, help="timed decisions at full settings")
     parser.add_argument(
@@ -199,18 +213,23 @@ def main() -> None:
     configure_torch(args.num_threads)  # as train.py runs
     clock = Clock(device)
     load_before = os.getloadavg()[0]
-    planner_kwargs = args.planner_kwargs
-    variants = {name: {**planner_kwargs, **kwargs} for name, kwargs in args.variants.items()}
+    hyperparams, shipped_skills = algo_settings(args.algo)
+    planner_kwargs = {**hyperparams.get("planner_kwargs", {}), **args.planner_kwargs}
+    variants = {
+        name: {**algo_settings(name)[0].get("planner_kwargs", {}), **args.planner_kwargs}
+        for name in args.variants
+    }
     for kwargs in (planner_kwargs, *variants.values()):
         PlannerConfig.from_kwargs(kwargs)  # a one-sentence error for an unknown field, before any work
 
-    skills = load_skills(args.skills)
-    env = SkillEnv(gym.make("sb3_skills/PointMaze40-v0"), skills)
+    skills = load_skills(args.skills or shipped_skills)
+    env = SkillEnv(gym.make(ENV_ID), skills)
     # schedule_steps=1: full horizon and final std floor from the first planned decision on
     algo = SkiMo(
         "SkiMoPolicy",
         env,
         skills=skills,
+        **{key: value for key, value in hyperparams.items() if key not in NOT_TAKEN},
         learning_starts=10**9,
         planner_kwargs={**planner_kwargs, "schedule_steps": 1},
         device=device,
@@ -300,7 +319,7 @@ def main() -> None:
         result["estimated_minutes_per_1m_env_steps"] = minutes_per_1m(
             variants[name], result["ms_per_decision_by_horizon"], ms_per_update
         )
-        result["planner_kwargs"] = args.variants[name]
+        result["planner_kwargs"] = variants[name]
     result = {
         "ms_per_decision": main_result["ms_per_decision"],
         "ms_per_update": round(ms_per_update, 2),
@@ -318,7 +337,8 @@ def main() -> None:
             planner_kwargs, main_result["ms_per_decision_by_horizon"], ms_per_update
         ),
         "warmup_env_steps_per_s": round(1 / warmup_s_per_step, 1),
-        "planner_kwargs": args.planner_kwargs,
+        "algo": args.algo,
+        "planner_kwargs": planner_kwargs,
         "variants": variant_results,
         "wall_clock": {
             "ms_per_decision": main_result["wall_ms_per_decision"],
@@ -334,7 +354,7 @@ def main() -> None:
             "torch_threads": args.num_threads,
             "clock": "process CPU time" if clock.cpu_time else "wall-clock time",
             "load_average_1min_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
-            "skills": args.skills or "shipped skimo",
+            "skills": str(args.skills or shipped_skills.name),
             "world_model_parameters": sum(p.numel() for p in policy.world_model.parameters()),
         },
     }

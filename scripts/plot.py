@@ -67,8 +67,8 @@ def main() -> None:
     )
     parser.add_argument(
         "--plan-model", choices=("world", "skills"), default="world",
-        help="decode plans with the fine-tuned world model's E and D, or the pretrained skill model's "
-        "(default: world)",
+        help="decode plans with the world model's E and D (as trained downstream), or the pretrained "
+        "skill model's (default: world)",
     )  # fmt: skip
     parser.add_argument(
         "--only", nargs="+", choices=("curves", "intervals", "episodes", "plan"), default=None,

@@ -161,23 +161,23 @@ def test_probability_of_improvement_at_the_largest_budget_both_reached(tmp_path)
     }
     assert result[P_IMPROVEMENT_TRAINING_KEY] is None  # no run has its training episodes recorded
     assert list(result) == ["skimo", "spirl", *RESERVED_KEYS]
-    assert result[p_improvement_key("skimo", "skimo_actor_planner")] is None  # the variant never ran
-    # the variant against the default, at the largest budget both reached
+    assert result[p_improvement_key("skimo", "skimo_authors")] is None  # the authors' settings never ran
+    # the default against the authors' settings, at the largest budget both reached
     for seed in range(3):
-        write_run(tmp_path, "skimo_actor_planner", seed, [500_000, 1_000_000], [0.9, 1.0])
+        write_run(tmp_path, "skimo_authors", seed, [500_000, 1_000_000], [0.9, 1.0])
     result = aggregate(load_run_curves(tmp_path)[0], reps=REPS)
-    assert result[p_improvement_key("skimo", "skimo_actor_planner")] == {
+    assert result[p_improvement_key("skimo", "skimo_authors")] == {
         "value": 0.0,
         "ci_low": 0.0,
         "ci_high": 0.0,
         "budget": 1_000_000,
-        "n_seeds": {"skimo": 5, "skimo_actor_planner": 3},
+        "n_seeds": {"skimo": 5, "skimo_authors": 3},
     }
     assert result[P_IMPROVEMENT_KEY]["budget"] == 1_500_000  # unchanged
     assert result["protocol"]["env_steps_reached"] == {
         "skimo": [1_500_000] * 5,
         "spirl": [2_000_000] * 4,
-        "skimo_actor_planner": [1_000_000] * 3,
+        "skimo_authors": [1_000_000] * 3,
     }
 
 
@@ -456,8 +456,8 @@ def test_the_records_folder_is_committed_not_ignored():
 def test_every_committed_record_is_of_its_algorithms_shipped_configuration():
     """A row of the README is what ``--algo NAME`` runs today: a record made under another configuration of
     its algorithm (a changed default, an entry renamed, skills trained again) must be moved or run again."""
-    from sb3_skills.experiment.algos import get_algo, merge_hyperparams
-    from sb3_skills.experiment.hyperparams import read_config
+    from sb3_skills.experiment.algos import get_algo
+    from sb3_skills.experiment.hyperparams import algo_hyperparams
     from sb3_skills.experiment.run_folder import weights_sha256
     from sb3_skills.skills.checkpoint import load_skills
 
@@ -468,7 +468,7 @@ def test_every_committed_record_is_of_its_algorithms_shipped_configuration():
         record = json.loads(path.read_text())
         spec = get_algo(record["algo"])
         assert path.parent.name == spec.name, f"{path} is a record of {spec.name}"
-        shipped = merge_hyperparams(read_config(spec.config_path(), record["env"]), spec.kwargs)
+        shipped = algo_hyperparams(spec, record["env"])
         shipped.pop("n_timesteps", None)
         assert record["hyperparams"] == shipped, f"{path} is not of {spec.config_path().name} + its kwargs"
         assert record["args"]["hyperparams"] == [], f"{path} was run with -params"
@@ -605,7 +605,7 @@ def test_the_aggregate_script_runs_on_a_grid_and_prints_both_comparisons(tmp_pat
     import sys
 
     for seed in range(3):
-        for algo, final in (("skimo", 0.8), ("spirl", 0.2), ("skimo_actor_planner", 0.5)):
+        for algo, final in (("skimo", 0.8), ("spirl", 0.2), ("skimo_authors", 0.5)):
             write_run(tmp_path / "grid", algo, seed, [500_000], [final])
     out, curves_out = tmp_path / "success.json", tmp_path / "curves.json"
     done = subprocess.run(
@@ -616,7 +616,7 @@ def test_the_aggregate_script_runs_on_a_grid_and_prints_both_comparisons(tmp_pat
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "P(skimo > spirl), eval. at 500000 env steps: 1.00" in done.stdout
-    assert "P(skimo > skimo_actor_planner), eval. at 500000 env steps: 1.00" in done.stdout
+    assert "P(skimo > skimo_authors), eval. at 500000 env steps: 1.00" in done.stdout
     success = json.loads(out.read_text())
     assert success["skimo"]["500000"]["iqm"] == pytest.approx(0.8)
     assert json.loads(curves_out.read_text())["spirl"]["iqm"] == pytest.approx([0.2])

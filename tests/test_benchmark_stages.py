@@ -49,7 +49,7 @@ def test_the_stages_of_a_grid_file_and_their_waves(tmp_path):
     shipped = waves(read_grid_file(COMPARISON, base))
     assert [len(wave) for wave in shipped] == [5, 3, 1]
     assert [(s.algos, s.seeds) for s in shipped[0]] == [
-        *((("skimo", "skimo_actor_planner"), (seed,)) for seed in range(3)),
+        *((("skimo", "skimo_authors"), (seed,)) for seed in range(3)),
         (("spirl",), tuple(range(5))),
         (("skill_sac",), tuple(range(3))),
     ]

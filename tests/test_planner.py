@@ -276,7 +276,7 @@ def random_world_model(device, obs_dim=6, latent_dim=10):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("settings", [TDMPC, ACTOR_IN_THE_PLAN], ids=["skimo", "actor_in_the_plan"])
+@pytest.mark.parametrize("settings", [TDMPC, ACTOR_IN_THE_PLAN], ids=["skimo_authors", "skimo"])
 @pytest.mark.parametrize("explore", [True, False], ids=["explore", "deterministic"])
 def test_optimised_planner_plans_what_a_plain_one_does_on_the_same_noise(device, settings, explore):
     model = random_world_model(device)

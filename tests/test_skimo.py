@@ -216,8 +216,8 @@ def test_fine_tuning_the_encoder_leaves_the_prior_alone():
 
 
 def test_the_encoder_is_fine_tuned_by_default_and_frozen_on_request():
-    """SkiMo's code fine-tunes E downstream; ``train_encoder=False`` (skimo_actor_planner) keeps the
-    pretrained E."""
+    """SkiMo's code fine-tunes E downstream (the class default); ``train_encoder=False`` (``--algo skimo``)
+    keeps the pretrained E."""
     for train_encoder in (True, False):
         algo, skills, _ = maze_skimo(
             learning_starts=10_000, **({} if train_encoder else {"train_encoder": False})

@@ -20,7 +20,7 @@ from sb3_skills.experiment.envs import make_env
 from sb3_skills.experiment.evaluate import evaluate, evaluate_parser
 from sb3_skills.experiment.hyperparams import eval_expression, parse_params
 from sb3_skills.experiment.run_folder import new_run_folder
-from sb3_skills.experiment.train import train, train_parser
+from sb3_skills.experiment.train import run_hyperparams, train, train_parser
 from sb3_skills.skills.checkpoint import PRETRAINED_DIR, load_skills, save_skills
 from sb3_skills.spirl import SPiRL
 from tests.conftest import script_env
@@ -289,6 +289,20 @@ def test_registry_entries():
     )
     assert variant.default_skills_path() == PRETRAINED_DIR / "v.safetensors"
     assert variant.config_path() == get_algo("spirl").config_path()
+
+
+def test_params_change_a_dict_of_the_config_key_by_key():
+    """-params "planner_kwargs:{'horizon': 5}" changes the horizon and keeps the rest of skimo.yml's planner
+    (its departures from the class defaults included), as a registry entry's kwargs do."""
+    shipped = run_hyperparams(get_algo("skimo"), train_parser().parse_args(["--algo", "skimo"]))
+    argv = ["--algo", "skimo", "-n", "1000", "-params", "planner_kwargs:{'horizon': 5}", "gamma:0.9"]
+    changed = run_hyperparams(get_algo("skimo"), train_parser().parse_args(argv))
+    assert changed["planner_kwargs"] == {**shipped["planner_kwargs"], "horizon": 5}
+    assert changed["planner_kwargs"]["actor_prior_coef"] == 1.0 and changed["gamma"] == 0.9
+    assert changed["n_timesteps"] == 1000 and shipped["n_timesteps"] == 1_500_000
+    authors_argv = train_parser().parse_args(["--algo", "skimo_authors"])
+    authors = run_hyperparams(get_algo("skimo_authors"), authors_argv)
+    assert authors["planner_kwargs"]["actor_prior_coef"] == 0.0 and authors["train_encoder"] is True
 
 
 def test_value_parsing():

@@ -223,9 +223,9 @@ def planned_positions(
     """Positions (horizon + 1, 2) the plan's skills lead to in the model: h_0 = E(s), h_k+1 = D(h_k, z_k),
     each decoded by the skill model's observation decoder O (the first row is O(E(s)), s reconstructed).
 
-    By default E and D are the world model's, fine-tuned during training, so the picture shows what the
-    planner believed; O was trained with the pretrained E, which ``use_skill_model`` uses (with its D)
-    instead.
+    By default E and D are the world model's (D fine-tuned during training, E too unless frozen), so the
+    picture shows what the planner believed; O was trained with the pretrained E, which ``use_skill_model``
+    uses (with its D) instead.
     """
     policy = model.policy
     skills = policy.skills

@@ -2,6 +2,8 @@
 # plus n_timesteps and policy. Every step count is in low-level env steps (docs/method.md).
 # Sources (docs/hyperparameters.md): the SkiMo paper; SkiMo's code, config/algo/skimo.yaml + config/skimo_maze.yaml (clvrai/skimo).
 # `skills` (the shipped SkiMo skill checkpoint) is passed by the algorithm registry, not set here.
+# Five settings ("ours" below) differ from SkiMo's code, which fails on this maze: 3 seeds of each to 0.5M env
+# steps (benchmarks/runs/skimo*, docs/deviations.md). `--algo skimo_authors` runs the code's values.
 
 default: &default
   n_timesteps: !!float 1.5e6      # the paper's maze curve reaches 0.96 success at 1.5M env steps
@@ -26,7 +28,7 @@ default: &default
   kl_coef_lr: !!float 3e-4        # skimo.yaml alpha_lr
   max_grad_norm: 100.0            # skimo.yaml grad_clip
   use_planner: true               # skimo.yaml use_cem
-  train_encoder: true             # skimo_agent.py: E and D are fine-tuned downstream
+  train_encoder: false            # ours: E stays as pretrained (skimo_agent.py fine-tunes E and D)
   planner_kwargs:
     n_samples: 512                # skimo.yaml num_sample_traj
     n_policy: 25                  # skimo.yaml num_policy_traj
@@ -37,12 +39,12 @@ default: &default
     momentum: 0.1                 # skimo.yaml cem_momentum
     max_std: 2.0                  # TD-MPC: std clamped to [floor, 2]
     min_std: 0.01                 # skimo_maze.yaml min_std: final std floor
-    min_std_start: 0.5            # skimo.yaml max_std: the std floor's start
+    min_std_start: 0.05           # ours: the std floor's start (skimo.yaml max_std: 0.5)
     horizon_start: 1              # SkiMo: horizon grows 1 -> 10
     schedule_steps: 1000000       # skimo_maze.yaml horizon_step and std_step
-    init_from_actor: false        # skimo_agent.py (TD-MPC): samples start at the warm start, std max_std
-    exploration_noise: true       # skimo_agent.py: the drawn elite plus N(0, std^2) in training
-    actor_prior_coef: 0.0         # skimo_agent.py: the plan's score is sum gamma^t R + gamma^T min Q, no log pi
+    init_from_actor: true         # ours: samples start at the actor trajectories (skimo_agent.py: at std max_std)
+    exploration_noise: false      # ours: the drawn elite as it is (skimo_agent.py adds N(0, std^2) in training)
+    actor_prior_coef: 1.0         # ours: the score adds sum gamma^t log pi (skimo_agent.py: R and Q alone)
 
 sb3_skills/PointMaze40-v0:
   <<: *default

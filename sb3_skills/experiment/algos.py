@@ -89,27 +89,28 @@ _SPECS = [
         "tab:blue",
         skill_method="skimo",
         takes_skills=True,
-        paper={1_000_000: "0.57", 1_500_000: "0.96"},
+        paper={1_000_000: "0.57", 1_500_000: "0.96"},  # skimo.yml's deviations from the paper's code aside
     ),
     AlgoSpec(
-        "skimo_actor_planner",
+        "skimo_authors",
         SkiMo,
-        "SkiMo, actor in the plan, frozen encoder (ours)",
+        "SkiMo with its authors' settings",
         "tab:olive",
         skill_method="skimo",
         takes_skills=True,
         config="skimo",
-        # the planner starts its samples at the actor's trajectories, scores log pi with the value, executes
-        # the drawn elite without extra noise, and E stays as pretrained (docs/deviations.md)
+        # SkiMo's code where skimo.yml deviates from it: E fine-tuned, samples from the warm start at std 2, a
+        # score of R and Q alone, the drawn elite plus N(0, std^2) in training, the std floor from 0.5
         kwargs={
-            "train_encoder": False,
+            "train_encoder": True,
             "planner_kwargs": {
-                "init_from_actor": True,
-                "exploration_noise": False,
-                "actor_prior_coef": 1.0,
-                "min_std_start": 0.05,
+                "init_from_actor": False,
+                "exploration_noise": True,
+                "actor_prior_coef": 0.0,
+                "min_std_start": 0.5,
             },
         },
+        paper={1_000_000: "0.57", 1_500_000: "0.96"},  # the paper's SkiMo ran its authors' code
     ),
     AlgoSpec(
         "skimo_no_cem",

@@ -61,7 +61,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
         type=_json_object,
         default=None,
         metavar="JSON",
-        help="planner settings over the model's, e.g. '{\"actor_prior_coef\": 1.0}' (PlannerConfig fields)",
+        help="planner settings over the model's, e.g. '{\"actor_prior_coef\": 0.0}' (PlannerConfig fields)",
     )
     return parser
 

@@ -15,7 +15,7 @@ import torch as th
 import yaml
 
 from sb3_skills.common.errors import UserError
-from sb3_skills.experiment.algos import AlgoSpec
+from sb3_skills.experiment.algos import AlgoSpec, merge_hyperparams
 
 # Config keys that are not constructor arguments (zoo semantics)
 FRONT_END_KEYS = ("n_timesteps", "policy", "n_envs")
@@ -109,6 +109,12 @@ def read_config(path: Path, env_id: str) -> dict[str, Any]:
     if not isinstance(entry, dict):
         raise UserError(f"The entry for {env_id} in {path} must be a mapping of hyperparameters.")
     return dict(entry)
+
+
+def algo_hyperparams(spec: AlgoSpec, env_id: str, conf_path: Path | None = None) -> dict[str, Any]:
+    """What ``--algo NAME`` runs on ``env_id`` before ``-params``: the entry of its config file (or of
+    ``conf_path``), with the registry's kwargs of the algorithm merged over it."""
+    return merge_hyperparams(read_config(conf_path or spec.config_path(), env_id), spec.kwargs)
 
 
 def _matches(value: Any, hint: Any) -> bool:

@@ -36,7 +36,7 @@ from sb3_skills.experiment.callbacks import (
 )
 from sb3_skills.experiment.cli import add_num_threads_argument, configure_torch, run_main
 from sb3_skills.experiment.envs import add_env_arguments, check_env_id, load_algo_skills, make_env
-from sb3_skills.experiment.hyperparams import parse_params, prepare_hyperparameters, read_config
+from sb3_skills.experiment.hyperparams import algo_hyperparams, parse_params, prepare_hyperparameters
 from sb3_skills.experiment.resume import check_run_folder, resumed_args
 from sb3_skills.experiment.run_folder import (
     ARGS_FILE,
@@ -182,6 +182,25 @@ def build_model(
         ) from None
 
 
+def run_hyperparams(spec: AlgoSpec, args: argparse.Namespace) -> dict[str, Any]:
+    """A run's hyperparameters: its config file (``-conf`` or the algorithm's own) with the registry's kwargs
+    and then ``-params`` merged over it, dicts such as ``planner_kwargs`` key by key, and ``n_timesteps`` from
+    ``-n`` or the file."""
+    conf_path = Path(args.conf_file) if args.conf_file else spec.config_path()
+    hyperparams = algo_hyperparams(spec, args.env, conf_path)
+    hyperparams = merge_hyperparams(hyperparams, parse_params(args.hyperparams))
+    n_timesteps = args.n_timesteps if args.n_timesteps is not None else hyperparams.get("n_timesteps")
+    if n_timesteps is None:
+        raise UserError(f"Give -n/--n-timesteps, or n_timesteps in {conf_path}.")
+    if not isinstance(n_timesteps, (int, float)) or isinstance(n_timesteps, bool) or n_timesteps <= 0:
+        raise UserError(f"-n/--n-timesteps must be a positive number of env steps, got {n_timesteps!r}.")
+    hyperparams["n_timesteps"] = int(n_timesteps)
+    n_envs = hyperparams.get("n_envs", 1)
+    if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
+        raise UserError(f"n_envs must be a positive integer, got {n_envs!r}.")
+    return hyperparams
+
+
 def train(args: argparse.Namespace) -> Path:
     """Runs one training as scripts/train.py describes and returns its run folder.
 
@@ -209,18 +228,8 @@ def _train(args: argparse.Namespace, run_lock: contextlib.ExitStack) -> Path:
     if args.eval_freq > 0 and args.eval_episodes < 1:
         raise UserError(f"--eval-episodes must be at least 1, got {args.eval_episodes}.")
 
-    conf_path = Path(args.conf_file) if args.conf_file else spec.config_path()
-    hyperparams = merge_hyperparams(read_config(conf_path, args.env), spec.kwargs)
-    hyperparams.update(parse_params(args.hyperparams))
-    n_timesteps = args.n_timesteps if args.n_timesteps is not None else hyperparams.get("n_timesteps")
-    if n_timesteps is None:
-        raise UserError(f"Give -n/--n-timesteps, or n_timesteps in {conf_path}.")
-    if not isinstance(n_timesteps, (int, float)) or isinstance(n_timesteps, bool) or n_timesteps <= 0:
-        raise UserError(f"-n/--n-timesteps must be a positive number of env steps, got {n_timesteps!r}.")
-    hyperparams["n_timesteps"] = n_timesteps = int(n_timesteps)
-    n_envs = hyperparams.get("n_envs", 1)
-    if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
-        raise UserError(f"n_envs must be a positive integer, got {n_envs!r}.")
+    hyperparams = run_hyperparams(spec, args)
+    n_timesteps = hyperparams["n_timesteps"]
     policy, kwargs = prepare_hyperparameters(spec, hyperparams)
     seed = args.seed if args.seed is not None else int(np.random.randint(2**31 - 1))
     env_seed = seed if state is None else seed + state["env_steps"]

@@ -77,8 +77,8 @@ class SkiMo(EnvStepCountingMixin, OffPolicyAlgorithm):
     :param kl_coef_lr: learning rate of log alpha
     :param max_grad_norm: gradient clipping of the model and the actor
     :param use_planner: act with CEM; False acts with the actor (skimo_no_cem)
-    :param train_encoder: fine-tune E with the model loss (SkiMo's code); False freezes the pretrained E (the
-        ``skimo_actor_planner`` variant; docs/deviations.md has the measurement behind it)
+    :param train_encoder: fine-tune E with the model loss (SkiMo's code); False freezes the pretrained E, as
+        ``--algo skimo`` does (docs/deviations.md has the measurement behind it)
     :param planner_kwargs: :class:`~sb3_skills.skimo.planner.PlannerConfig` fields (gamma defaults to
         ``gamma``)
     :param policy_kwargs: more :class:`SkiMoPolicy` arguments (``world_model_kwargs`` override the sizes read
