@@ -13,6 +13,11 @@ written to benchmarks/planner.json (benchmarks/planner_cuda.json with ``--device
 - ``hidden_layer``: the ceiling of ``efficiency`` for layers computed as the world model computes them: one
   hidden layer ELU(W x + b) at the planner's shape, its product alone, and ``efficiency_ceiling`` = the
   layer's rate / peak (the ELU and the bias are passes over memory that the product count leaves out);
+  ``torch_layer_gflops`` the same layer on the torch path;
+- ``bias_elu``: ``native`` where the hidden layers' bias and ELU ran in the compiled kernel
+  (:mod:`sb3_skills.skimo.native`), else ``torch``; ``torch_path`` the full-settings decision measured again
+  on the torch path in the same run (its ``speedup`` = its time / the native one's), the reference for the
+  kernel's gain on this machine;
 - ``ms_per_update``: one gradient update (model, actor and KL coefficient) at batch 128 x N = 10 skills;
 - ``train_env_steps_per_s``: a whole SkiMo run (SkillEnv, planning at full horizon, updates at the default
   cadence of 10 every 500 env steps), timed after a short warm-up that fills the buffer;
@@ -57,9 +62,9 @@ from sb3_skills.experiment.algos import get_algo
 from sb3_skills.experiment.cli import configure_torch, run_main
 from sb3_skills.experiment.hyperparams import algo_hyperparams, prepare_hyperparameters
 from sb3_skills.skills import SkillEnv, load_skills
-from sb3_skills.skimo import SkiMo
+from sb3_skills.skimo import SkiMo, native
 from sb3_skills.skimo.planner import PlannerConfig
-from sb3_skills.skimo.world_model import elu_
+from sb3_skills.skimo.world_model import linear_elu_
 
 ENV_ID = "sb3_skills/PointMaze40-v0"
 # Constructor arguments that the benchmark sets itself: it times decisions and updates, not a whole run
@@ -127,9 +132,10 @@ def product_gflops(rows: int, inputs: int, outputs: int, device: th.device, cloc
 
 def hidden_layer_ceiling(rows: int, width: int, device: th.device, clock: Clock) -> dict[str, float]:
     """The most a planner made of the world model's hidden layers could reach: GFLOP/s of one hidden layer
-    ELU(W x + b) (W: width x width, x: width x rows) as the rollout computes it (one product with the bias,
-    then :func:`~sb3_skills.skimo.world_model.elu_` in place), beside its product alone; the ratio is the
-    share of the layer's time spent multiplying, which no scheduling of the products can raise."""
+    ELU(W x + b) (W: width x width, x: width x rows) as the rollout computes it
+    (:func:`~sb3_skills.skimo.world_model.linear_elu_`), on its path and on the torch path, beside its product
+    alone; the ratio is the share of the layer's time spent multiplying, which no scheduling of the products
+    can raise."""
     weight, x = th.randn(width, width, device=device) / width**0.5, th.randn(width, rows, device=device)
     bias, out, scratch = (
         th.randn(width, 1, device=device),
@@ -144,17 +150,23 @@ def hidden_layer_ceiling(rows: int, width: int, device: th.device, clock: Clock)
 
     def hidden_layers() -> None:
         for _ in range(repeats):
-            elu_(th.addmm(bias, weight, x, out=out), scratch)
+            linear_elu_(weight, bias, x, out, scratch)
 
-    products(), hidden_layers()
+    def torch_hidden_layers() -> None:
+        with native.torch_path():
+            hidden_layers()
+
+    products(), hidden_layers(), torch_hidden_layers()
     gflop = 2 * rows * width * width * repeats / 1e9
     product_s = min(timings(products, 15, clock)["clock"])
     layer_s = min(timings(hidden_layers, 15, clock)["clock"])
+    torch_layer_s = min(timings(torch_hidden_layers, 15, clock)["clock"])
     return {
         "shape": f"{width}x{width} @ {width}x{rows}",
         "product_gflops": round(gflop / product_s, 1),
         "layer_gflops": round(gflop / layer_s, 1),
         "product_share": round(product_s / layer_s, 3),
+        "torch_layer_gflops": round(gflop / torch_layer_s, 1),
     }
 
 
@@ -247,8 +259,9 @@ def main() -> None:
     def decide() -> None:
         _, state[0] = policy.act(obs, state[0], explore=True)
 
-    def measure(kwargs: dict[str, Any], repeats: int) -> dict[str, Any]:
-        """Decision cost at full settings and per horizon with the planner settings ``kwargs``."""
+    def measure(kwargs: dict[str, Any], repeats: int, per_horizon: bool = True) -> dict[str, Any]:
+        """Decision cost at full settings and (``per_horizon``) per horizon with the planner settings
+        ``kwargs``."""
         full = PlannerConfig.from_kwargs({**kwargs, "schedule_steps": 1})
         policy.planner.config = full
         state[0] = None
@@ -256,7 +269,7 @@ def main() -> None:
         times = timings(decide, repeats, clock)
         gflop = count_flops(decide) / 1e9
         by_horizon = {}
-        for horizon in range(1, full.horizon + 1):
+        for horizon in range(1, full.horizon + 1 if per_horizon else 1):
             policy.planner.config = PlannerConfig.from_kwargs(
                 {**kwargs, "horizon": horizon, "horizon_start": horizon, "schedule_steps": 1}
             )
@@ -286,6 +299,8 @@ def main() -> None:
     peak_by_shape = peak_gflops(PlannerConfig.from_kwargs(planner_kwargs), device, clock)
     main_result = measure(planner_kwargs, args.decisions)
     variant_results = {name: measure(kwargs, args.decisions) for name, kwargs in variants.items()}
+    with native.torch_path():
+        torch_result = measure(planner_kwargs, args.decisions, per_horizon=False)
     # the peak again after the decisions, so that both ends of the run's load are in it
     peak_by_shape = {
         shape: max(rate, again)
@@ -332,6 +347,13 @@ def main() -> None:
         "achieved_gflop_per_s": main_result["achieved_gflop_per_s"],
         "peak_gflops_by_shape": peak_by_shape,
         "hidden_layer": ceiling,
+        "bias_elu": "native" if device.type == "cpu" and native.active_kernel() is not None else "torch",
+        "torch_path": {
+            "ms_per_decision": torch_result["ms_per_decision"],
+            "achieved_gflops": torch_result["achieved_gflops"],
+            "efficiency": round(torch_result["achieved_gflops"] / peak, 3),
+            "speedup": round(torch_result["ms_per_decision"] / main_result["ms_per_decision"], 3),
+        },
         "ms_per_decision_by_horizon": main_result["ms_per_decision_by_horizon"],
         "estimated_minutes_per_1m_env_steps": minutes_per_1m(
             planner_kwargs, main_result["ms_per_decision_by_horizon"], ms_per_update

@@ -7,6 +7,7 @@ import torch as th
 
 from sb3_skills.common.errors import UserError
 from sb3_skills.skills.distributions import SquashedDiagGaussian
+from sb3_skills.skimo import native
 from sb3_skills.skimo.planner import CEMPlanner, PlannerConfig, WorldModel, _sample
 from sb3_skills.skimo.world_model import SkillWorldModel
 
@@ -304,9 +305,16 @@ def test_optimised_planner_plans_what_a_plain_one_does_on_the_same_noise(device,
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_world_model_fast_paths_equal_the_plain_ones(device):
-    """rollout, Q, pi and next without gradients (feature-major, fused first layers, in place) against the
-    plain nn.Sequential path with autograd on."""
+@pytest.mark.parametrize("kernel", ["native", "torch"])
+def test_world_model_fast_paths_equal_the_plain_ones(device, kernel, monkeypatch):
+    """rollout, Q, pi and next without gradients (feature-major, fused first layers, in place, the hidden
+    layers' bias and ELU by the compiled kernel or by torch) against the plain nn.Sequential path with
+    autograd on."""
+    if kernel == "native":
+        if device == "cpu" and native.bias_elu_kernel() is None:
+            pytest.skip("the bias-and-ELU kernel could not be built here (no C compiler)")
+    else:
+        monkeypatch.setattr(native, "_torch_path_only", True)
     model = random_world_model(device)
     generator = th.Generator().manual_seed(4)
     h, z = th.randn(2, 1, 128, generator=generator), th.rand(2, 7, 4, 10, generator=generator) * 2 - 1

@@ -58,6 +58,13 @@ def test_the_wheel_trains_outside_the_checkout(tmp_path):
         cwd=work, env=env, capture_output=True, text=True, check=True,
     ).stdout  # fmt: skip
     assert Path(where.strip()).is_relative_to(venv), where
+    kernel = subprocess.run(
+        [python, "-c", "from sb3_skills.skimo import native; "
+         "print(native.SOURCE.is_file(), native.bias_elu_kernel() is not None)"],
+        cwd=work, env={**env, "SB3_SKILLS_CACHE": str(tmp_path / "cache")}, capture_output=True, text=True,
+        check=True,
+    ).stdout.split()  # fmt: skip
+    assert kernel == ["True", str(shutil.which("cc") is not None)]  # the kernel's source is in the wheel
     argv = ["--algo", "spirl", "-n", "2000", "--seed", "0", "-f", "logs", "--eval-freq", "1000"]
     argv += ["--eval-episodes", "1", "--verbose", "0"]
     subprocess.run(

@@ -23,6 +23,7 @@ from sb3_skills.common.errors import UserError
 from sb3_skills.skills.distributions import SquashedDiagGaussian
 from sb3_skills.skills.model import SkillModel
 from sb3_skills.skills.networks import Normalizer, mlp
+from sb3_skills.skimo.native import active_kernel
 
 # exp(x) - 1 rounds to -1 in float32 below x = -17.3: clamping there changes no ELU value, and keeps exp from
 # subnormal results, which x86 computes with slow assists (measured: 10 % of a rollout of the shipped model)
@@ -48,6 +49,18 @@ def elu_(x: th.Tensor, scratch: th.Tensor) -> th.Tensor:
     return th.maximum(x, scratch, out=x)
 
 
+def linear_elu_(
+    weight: th.Tensor, bias: th.Tensor, x: th.Tensor, out: th.Tensor, scratch: th.Tensor
+) -> th.Tensor:
+    """out <- ELU(W x + b) for feature-major x (in, rows), ``scratch`` of out's shape: on a CPU the product,
+    then the bias and ELU in one pass (:mod:`sb3_skills.skimo.native`), else ``addmm`` then :func:`elu_`."""
+    kernel = active_kernel() if out.device.type == "cpu" else None
+    if kernel is not None and out.dtype == th.float32 and out.is_contiguous() and bias.is_contiguous():
+        kernel(th.mm(weight, x, out=out), bias)
+        return out
+    return elu_(th.addmm(bias, weight, x, out=out), scratch)
+
+
 def _linears(net: nn.Sequential) -> list[nn.Linear]:
     return [layer for layer in net if isinstance(layer, nn.Linear)]
 
@@ -70,7 +83,7 @@ def _mlp_(
     layers alternate between the two ``buffers`` (width, rows), the ELU of each using the other (the layer's
     spent input) as scratch; the output layer writes into ``out`` if given."""
     for i, (weight, bias) in enumerate(layers[:-1]):
-        x = elu_(th.addmm(bias, weight, x, out=buffers[i % 2]), buffers[(i + 1) % 2])
+        x = linear_elu_(weight, bias, x, buffers[i % 2], buffers[(i + 1) % 2])
     weight, bias = layers[-1]
     return th.addmm(bias, weight, x, out=out)
 
@@ -82,9 +95,13 @@ def _forward(net: nn.Sequential, x: th.Tensor) -> th.Tensor:
     if th.is_grad_enabled():
         return net(x)
     layers = [_layer(linear) for linear in _linears(net)]
-    rows = x.reshape(-1, x.shape[-1]).t()
+    # the leading dimensions flattened in the order they lie in memory (a view, or a copy of whole rows, where
+    # x is a view such as rollout's latents), the output given back in x's order as a view
+    order = sorted(range(x.dim() - 1), key=x.stride, reverse=True)
+    rows = x.permute(*order, -1).movedim(-1, 0).reshape(x.shape[-1], -1)
     buffers = rows.new_empty(2, layers[0][0].shape[0], rows.shape[1]).unbind()
-    return _mlp_(rows, layers, buffers).t().reshape(*x.shape[:-1], -1)
+    out = _mlp_(rows, layers, buffers).view(-1, *(x.shape[i] for i in order))
+    return out.permute(*(1 + order.index(i) for i in range(x.dim() - 1)), 0)
 
 
 def bounds_normalizer(space: spaces.Box) -> tuple[np.ndarray, np.ndarray]:
@@ -188,7 +205,8 @@ class SkillWorldModel(nn.Module):
             x = x.reshape(-1, x.shape[-1]).t()
             pair = x.new_empty(2, twins[0][0].out_features, x.shape[1])
             weight, bias = _layer(twins[0][0], twins[1][0])
-            hidden = elu_(th.addmm(bias, weight, x), pair.view(-1, x.shape[1]))
+            scratch = pair.view(-1, x.shape[1])
+            hidden = linear_elu_(weight, bias, x, th.empty_like(scratch), scratch)
             values = th.cat(
                 [
                     _mlp_(y, [_layer(linear) for linear in layers[1:]], pair.unbind())
@@ -230,7 +248,7 @@ class SkillWorldModel(nn.Module):
         buffers, scratch = pair.unbind(), pair.view(2 * width, n)
         steps, next_latents = states.unbind(), states[1:, :hdim].unbind()
         for t, reward_t in enumerate(rewards.unbind()):
-            elu_(th.addmm(first[1], first[0], steps[t], out=hidden), scratch)
+            linear_elu_(*first, steps[t], hidden, scratch)
             _mlp_(d_hidden, dynamics_layers, buffers, out=next_latents[t])
             _mlp_(r_hidden, reward_layers, buffers, out=reward_t)
         latents = states[:, :hdim].permute(2, 0, 1).view(*lead, horizon + 1, hdim)
