@@ -32,6 +32,10 @@ def test_kernel_is_elu_of_x_plus_bias_to_float32_rounding(fresh_kernel, tmp_path
     exact = th.nn.functional.elu((x + bias).double()).float()
     assert (actual - exact).abs().max() <= 2e-7
     assert th.equal(actual[(x + bias) > 0], (x + bias)[(x + bias) > 0])  # the identity side exactly
+    special = th.tensor([[float("nan"), float("inf"), -float("inf"), 0.0]])
+    expected, actual = th.nn.functional.elu(special), special.clone()
+    kernel(actual, th.zeros(1, 1))
+    th.testing.assert_close(actual, expected, equal_nan=True)  # a diverged model stays visible
 
 
 @needs_compiler

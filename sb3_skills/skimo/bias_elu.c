@@ -32,7 +32,7 @@ void bias_elu(float *restrict x, const float *restrict bias, int64_t rows, int64
             float u = v < 0.f ? v : 0.f;
             u = u > -20.f ? u : -20.f;
             const float e = exp_nonpositive(u) - 1.f;
-            row[c] = v > 0.f ? v : e;
+            row[c] = v <= 0.f ? e : v; /* NaN stays NaN, as in torch */
         }
     }
 }
