@@ -95,3 +95,22 @@ def ray_head() -> Iterator[str]:
     finally:
         start.kill()
         end_session(start.pid)
+
+
+@pytest.fixture
+def bias_elu_calls(monkeypatch) -> list[tuple[int, ...]]:
+    """The shapes the planner's compiled bias-and-ELU kernel is called on from here on (the test is skipped
+    where no kernel could be built): the proof that a fast path took the kernel, not the torch fallback."""
+    from sb3_skills.skimo import native
+
+    kernel = native.bias_elu_kernel()
+    if kernel is None:
+        pytest.skip("the bias-and-ELU kernel could not be built here (no C compiler)")
+    calls: list[tuple[int, ...]] = []
+
+    def counted(x, bias):
+        calls.append(tuple(x.shape))
+        kernel(x, bias)
+
+    monkeypatch.setattr(native, "bias_elu_kernel", lambda: counted)
+    return calls

@@ -306,13 +306,14 @@ def test_optimised_planner_plans_what_a_plain_one_does_on_the_same_noise(device,
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("kernel", ["native", "torch"])
-def test_world_model_fast_paths_equal_the_plain_ones(device, kernel, monkeypatch):
+def test_world_model_fast_paths_equal_the_plain_ones(device, kernel, monkeypatch, request):
     """rollout, Q, pi and next without gradients (feature-major, fused first layers, in place, the hidden
     layers' bias and ELU by the compiled kernel or by torch) against the plain nn.Sequential path with
     autograd on."""
     if kernel == "native":
-        if device == "cpu" and native.bias_elu_kernel() is None:
-            pytest.skip("the bias-and-ELU kernel could not be built here (no C compiler)")
+        if device != "cpu":
+            pytest.skip("the bias-and-ELU kernel is a CPU one")
+        kernel_calls = request.getfixturevalue("bias_elu_calls")
     else:
         monkeypatch.setattr(native, "_torch_path_only", True)
     model = random_world_model(device)
@@ -333,6 +334,8 @@ def test_world_model_fast_paths_equal_the_plain_ones(device, kernel, monkeypatch
         h_next = model.next(h[:, 0], z[:, 0, 0])
     th.testing.assert_close(h_next, model.next(h[:, 0], z[:, 0, 0]).detach(), rtol=1e-5, atol=1e-5)
     assert model.Q(h[:, 0], z[:, 0, 0]).requires_grad  # the plain path still trains
+    if kernel == "native":
+        assert len(kernel_calls) > 10  # every hidden layer of D, R, Q and pi went through it
 
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs a GPU")

@@ -34,7 +34,8 @@ SOURCE = Path(__file__).with_name("bias_elu.c")
 FLAGS = (
     "-O3",
     "-march=native",
-    "-mprefer-vector-width=512",
+    # x86 only (gcc's aarch64 refuses it): AVX-512 where the CPU has it, not just AVX2
+    *(("-mprefer-vector-width=512",) if platform.machine().lower() in ("x86_64", "amd64") else ()),
     "-fopenmp-simd",
     "-fno-math-errno",
     "-fno-trapping-math",
@@ -86,6 +87,7 @@ def _compile(compiler: str) -> Path:
         )
         if result.returncode != 0:
             raise RuntimeError(result.stderr.strip().splitlines()[-1] if result.stderr.strip() else "failed")
+        os.chmod(partial, 0o644)  # mkstemp's 0600 would keep a shared cache's other users out
         os.replace(partial, library)
     finally:
         Path(partial).unlink(missing_ok=True)

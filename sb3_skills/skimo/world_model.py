@@ -55,7 +55,15 @@ def linear_elu_(
     """out <- ELU(W x + b) for feature-major x (in, rows), ``scratch`` of out's shape: on a CPU the product,
     then the bias and ELU in one pass (:mod:`sb3_skills.skimo.native`), else ``addmm`` then :func:`elu_`."""
     kernel = active_kernel() if out.device.type == "cpu" else None
-    if kernel is not None and out.dtype == th.float32 and out.is_contiguous() and bias.is_contiguous():
+    if (
+        kernel is not None
+        and out.dtype == bias.dtype == th.float32
+        and bias.device == out.device
+        and out.dim() == 2
+        and bias.shape == (out.shape[0], 1)
+        and out.is_contiguous()
+        and bias.is_contiguous()
+    ):  # what the kernel reads: a packed float32 matrix and one bias per row, in host memory
         kernel(th.mm(weight, x, out=out), bias)
         return out
     return elu_(th.addmm(bias, weight, x, out=out), scratch)
@@ -100,7 +108,7 @@ def _forward(net: nn.Sequential, x: th.Tensor) -> th.Tensor:
     order = sorted(range(x.dim() - 1), key=x.stride, reverse=True)
     rows = x.permute(*order, -1).movedim(-1, 0).reshape(x.shape[-1], -1)
     buffers = rows.new_empty(2, layers[0][0].shape[0], rows.shape[1]).unbind()
-    out = _mlp_(rows, layers, buffers).view(-1, *(x.shape[i] for i in order))
+    out = _mlp_(rows, layers, buffers).view(layers[-1][0].shape[0], *(x.shape[i] for i in order))
     return out.permute(*(1 + order.index(i) for i in range(x.dim() - 1)), 0)
 
 
