@@ -104,7 +104,7 @@ def bias_elu_kernel() -> BiasELU | None:
     if compiler is None:
         warnings.warn(
             "sb3_skills: no C compiler found (cc, or $CC), so SkiMo's planner computes its hidden layers "
-            "with torch, about a third slower on a CPU; set SB3_SKILLS_NATIVE=0 to silence this.",
+            "with torch, about a quarter slower on a CPU; set SB3_SKILLS_NATIVE=0 to silence this.",
             stacklevel=2,
         )
         return None
@@ -113,7 +113,7 @@ def bias_elu_kernel() -> BiasELU | None:
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
         warnings.warn(
             f"sb3_skills: could not build the planner's bias-and-ELU kernel with {compiler} ({error}); "
-            "using the torch path, about a third slower on a CPU.",
+            "using the torch path, about a quarter slower on a CPU.",
             stacklevel=2,
         )
         return None
