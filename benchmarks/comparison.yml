@@ -9,6 +9,10 @@
 - {algos: [skimo, skimo_authors], seeds: [0], n_timesteps: 500000}
 - {algos: [skimo, skimo_authors], seeds: [1], n_timesteps: 500000}
 - {algos: [skimo, skimo_authors], seeds: [2], n_timesteps: 500000}
+# SkiMo on its skill model pretrained longer (70k steps against 40k; latent rollout error 0.84 cells after 10
+# skills against 0.93, benchmarks/skills.json), 3 seeds to 0.5M against skimo's above: whether it becomes
+# skimo's checkpoint before the 1M wave
+- {algos: [skimo_long], seeds: 3, n_timesteps: 500000}
 # SPiRL's and SkillSAC's records predate the training episodes: run again (about 4 h of a core in all, in
 # runs of 0.3-0.7 h), on the core the 0.5M comparison leaves free while its last run ends
 - {algos: [spirl], seeds: 5, n_timesteps: 2000000}

@@ -291,6 +291,15 @@ def test_registry_entries():
     assert variant.config_path() == get_algo("spirl").config_path()
 
 
+def test_every_entry_on_skills_ships_a_checkpoint_of_its_method():
+    for spec in ALGOS.values():
+        if spec.uses_skill_env:
+            skills = load_skills(spec.default_skills_path())
+            assert skills.config.method == spec.skill_method, spec.name
+            if spec.name == "skimo_no_joint":
+                assert not skills.config.joint
+
+
 def test_params_change_a_dict_of_the_config_key_by_key():
     """-params "planner_kwargs:{'horizon': 5}" changes the horizon and keeps the rest of skimo.yml's planner
     (its departures from the class defaults included), as a registry entry's kwargs do."""
