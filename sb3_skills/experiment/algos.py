@@ -147,6 +147,18 @@ _SPECS = [
         config="skimo",
     ),
     AlgoSpec(
+        "skimo_no_log_pi",
+        SkiMo,
+        "SkiMo, plans scored by R and Q alone",
+        "tab:red",
+        skill_method="skimo",
+        takes_skills=True,
+        config="skimo",
+        # the one of skimo's five deviations that costs arithmetic (a third of a decision's), back at SkiMo's
+        # code: whether the other four suffice on this maze
+        kwargs={"planner_kwargs": {"actor_prior_coef": 0.0}},
+    ),
+    AlgoSpec(
         "spirl",
         SPiRL,
         "SPiRL",
