@@ -191,8 +191,11 @@ def speed_lines(bench: Path) -> list[str]:
             line += f" (about {planner['estimated_minutes_per_1m_env_steps'] / 60:.1f} h per 1M env steps)"
         lines.append(line + " (`benchmarks/planner.json`)")
     skills = _load(bench, "skills.json") or {}
-    pretrain = [f"{LABELS.get(k, k)}: {v['pretrain_minutes']:.0f} min for {v['pretrain_steps'] / 1000:g}k steps"
-                for k, v in skills.items() if isinstance(v, dict) and "pretrain_minutes" in v]  # fmt: skip
+    pretrain = [
+        f"{LABELS.get(k, k)}: {v['pretrain_minutes']:.0f} min for {v['pretrain_steps'] / 1000:g}k steps"
+        for k, v in skills.items()
+        if isinstance(v, dict) and "pretrain_minutes" in v
+    ]
     if pretrain:
         lines.append(f"- skill pretraining: {'; '.join(pretrain)} (`benchmarks/skills.json`)")
     success = _load(bench, "maze_success.json") or {}

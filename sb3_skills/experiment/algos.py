@@ -141,7 +141,7 @@ _SPECS = [
         "tab:pink",
         skill_method="skimo",
         takes_skills=True,
-        # skimo's pretraining recipe (seed 0, batch 64, constant learning rate) run to 70k steps instead of 40k;
+        # skimo's pretraining recipe (seed 0, batch 64, constant learning rate) run to 70k steps, not 40k;
         # the authors' maze model trained 140k steps at batch 512
         checkpoint="skimo_long.safetensors",
         config="skimo",
