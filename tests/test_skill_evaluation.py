@@ -95,3 +95,17 @@ def test_evaluate_skills_script_writes_json_and_picture(tmp_path, monkeypatch):
     assert 0 < entry["prior_coverage"] <= 1 and entry["pretrain_steps"] == 0
     assert entry["prior_median_displacement_cells"] > 0 and entry["data_median_displacement_cells"] > 0
     assert (tmp_path / "out" / "prior_rollouts_skimo.png").stat().st_size > 10_000
+
+
+def test_the_readme_table_of_skills_is_skills_json():
+    """Every model in benchmarks/skills.json has its README row, with the JSON's numbers as the README rounds
+    them (steps, action MSE, latent rollout error after 1 / 5 / 10 skills, prior coverage)."""
+    skills = json.loads((REPO / "benchmarks" / "skills.json").read_text())
+    readme = (REPO / "README.md").read_text()
+    for name, entry in skills.items():
+        errors = entry.get("state_error_after_skills")
+        rollout = " / ".join(f"{errors[k]:.2f}" for k in ("1", "5", "10")) if errors else "-"
+        cells = f"| {entry['action_mse']:.3f} | {rollout} | {entry['prior_coverage']:.1%} |"
+        rows = [line for line in readme.splitlines() if line.startswith("|") and line.endswith(cells)]
+        assert len(rows) == 1, f"README has {len(rows)} rows ending {cells!r} (the {name} entry of skills.json)"
+        assert f"| {entry['pretrain_steps'] // 1000}k " in rows[0], (name, rows[0])
