@@ -13,8 +13,8 @@
 # skills against 0.93, benchmarks/skills.json), 3 seeds to 0.5M against skimo's above: whether it becomes
 # skimo's checkpoint before the 1M wave
 - {algos: [skimo_long], seeds: 3, n_timesteps: 500000}
-# SkiMo without the log pi term in the plan's score (SkiMo's code's score, R and Q alone, and a third less
-# planning arithmetic), its other four deviations kept, 3 seeds to 0.5M against skimo's: whether that one
+# SkiMo without the log pi term in the plan's score (SkiMo's code's score, R and Q alone, and a third fewer
+# planning FLOPs), its other four deviations kept, 3 seeds to 0.5M against skimo's: whether that one
 # deviation is needed once the catch-up updates are in
 - {algos: [skimo_no_log_pi], seeds: 3, n_timesteps: 500000}
 # SPiRL's and SkillSAC's records predate the training episodes: run again (about 4 h of a core in all, in

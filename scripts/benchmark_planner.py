@@ -30,8 +30,8 @@ as ``scripts/train.py --algo skimo`` runs it), its planner fields overridden by 
 (:class:`~sb3_skills.skimo.planner.PlannerConfig` fields as JSON). The planner of each of ``--variants``
 (default ``skimo_authors``, SkiMo's code's settings: the value without the actor's log-likelihood, samples
 from the warm-start mean at std 2, TD-MPC's exploration noise; and ``skimo_no_log_pi``, skimo's planner with
-that value alone), with the same ``--planner-kwargs``, is measured too, under ``variants``; its
-``estimated_minutes_per_1m_env_steps`` counts ``--algo``'s update cost.
+only its value changed to the code's), with the same ``--planner-kwargs``, is measured too, under
+``variants``; its ``estimated_minutes_per_1m_env_steps`` counts ``--algo``'s update cost.
 
 On CPU with one torch thread (``--num-threads``, default 1) times are the process's CPU time: on a machine
 shared with other jobs that is what the run costs a core of its own (wall-clock times, which count the other

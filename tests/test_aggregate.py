@@ -507,7 +507,17 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
         "evaluations": [{"env_steps": 150_000, "success_rate": 0.9}],
     }
     (bench / "end_to_end.json").write_text(json.dumps(end_to_end))
+    skills = {
+        "skimo": {"pretrain_minutes": 55.9, "pretrain_steps": 40_000},
+        "skimo_long": {"pretrain_minutes": 248.7, "pretrain_steps": 70_000},
+        "spirl": {"pretrain_minutes": None, "pretrain_steps": None},  # a checkpoint without the metadata
+    }
+    (bench / "skills.json").write_text(json.dumps(skills))
     section = readme.render(bench)
+    assert (
+        "- skill pretraining: SkiMo: 56 min for 40k steps; SkiMo on longer-pretrained skills: 249 min for "
+        "70k steps (`benchmarks/skills.json`)"
+    ) in section
     assert "trained SkiMo agent (its first evaluation with success >= 0.7): 83 min (install 2 min" in section
     assert "81 min of the main job to 150k env steps" in section
     end_to_end.update(minutes=None, train_minutes=None, trained_at_env_steps=None)
@@ -531,10 +541,15 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
         "on the training episodes (rliable's probability of improvement): not computed yet, as no budget has "
         "runs of both"
     ) in section
+    # no skimo_long runs: its pair is in the JSON with no value
+    assert (
+        "Probability that a SkiMo on longer-pretrained skills run beats a SkiMo run on the evaluations "
+        "(rliable's probability of improvement): not computed yet"
+    ) in section
     (bench / "maze_success.json").write_text(json.dumps({**success, P_IMPROVEMENT_KEY: None}))
-    assert "on the evaluations (rliable's probability of improvement): not computed yet" in (
-        readme.render(bench)
-    )
+    assert (
+        "beats a SPiRL run on the evaluations (rliable's probability of improvement): not computed yet"
+    ) in readme.render(bench)
     assert (
         "train.: the fraction of a run's training episodes (the exploring policy) that ended in the 100k env "
         "steps up to the budget, the SkiMo paper's measure"

@@ -107,5 +107,6 @@ def test_the_readme_table_of_skills_is_skills_json():
         rollout = " / ".join(f"{errors[k]:.2f}" for k in ("1", "5", "10")) if errors else "-"
         cells = f"| {entry['action_mse']:.3f} | {rollout} | {entry['prior_coverage']:.1%} |"
         rows = [line for line in readme.splitlines() if line.startswith("|") and line.endswith(cells)]
-        assert len(rows) == 1, f"README has {len(rows)} rows ending {cells!r} (the {name} entry of skills.json)"
-        assert f"| {entry['pretrain_steps'] // 1000}k " in rows[0], (name, rows[0])
+        assert len(rows) == 1, f"README: {len(rows)} rows end {cells!r} (the {name} entry of skills.json)"
+        steps, minutes = f"| {entry['pretrain_steps'] // 1000}k ", f" | {entry['pretrain_minutes']:.1f} "
+        assert steps in rows[0] and minutes in rows[0], (name, rows[0])

@@ -292,12 +292,34 @@ def test_registry_entries():
 
 
 def test_every_entry_on_skills_ships_a_checkpoint_of_its_method():
+    from sb3_skills.experiment.run_folder import weights_sha256
+
+    digests = {}
     for spec in ALGOS.values():
         if spec.uses_skill_env:
             skills = load_skills(spec.default_skills_path())
             assert skills.config.method == spec.skill_method, spec.name
-            if spec.name == "skimo_no_joint":
-                assert not skills.config.joint
+            assert skills.config.joint == (spec.name != "skimo_no_joint"), spec.name
+            digests.setdefault(spec.default_skills_path().name, weights_sha256(skills))
+    assert len(set(digests.values())) == len(digests), "two shipped checkpoints hold the same weights"
+    # skimo_long is skimo's recipe trained longer: the same settings but the steps
+    short, long = (load_skills(get_algo(name).default_skills_path()) for name in ("skimo", "skimo_long"))
+    assert short.config == long.config
+    assert (short.metadata["pretrain_steps"], long.metadata["pretrain_steps"]) == (40_000, 70_000)
+    timing = ("pretrain_steps", "pretrain_minutes", "iterations_per_s")
+    recipe = [{k: v for k, v in m.metadata.items() if k not in timing} for m in (short, long)]
+    assert recipe[0] == recipe[1] and recipe[0]["batch_size"] == 64, recipe
+
+
+def test_the_skimo_variants_change_only_what_their_entry_says():
+    """skimo_no_log_pi is skimo.yml with the plan's score alone changed, skimo_long skimo.yml as it is."""
+    from sb3_skills.experiment.hyperparams import algo_hyperparams
+
+    skimo = algo_hyperparams(get_algo("skimo"), MAZE)
+    assert algo_hyperparams(get_algo("skimo_long"), MAZE) == skimo
+    no_log_pi = algo_hyperparams(get_algo("skimo_no_log_pi"), MAZE)
+    assert skimo["planner_kwargs"]["actor_prior_coef"] == 1.0
+    assert no_log_pi == {**skimo, "planner_kwargs": {**skimo["planner_kwargs"], "actor_prior_coef": 0.0}}
 
 
 def test_params_change_a_dict_of_the_config_key_by_key():

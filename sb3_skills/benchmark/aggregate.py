@@ -43,9 +43,15 @@ from sb3_skills.experiment.run_folder import best_run, runs_by_key, scan_runs
 # Env steps past a budget at which an evaluation still counts as at it (module docstring): one skill of
 # H = 10 env steps, for up to 10 envs
 BUDGET_SLACK = 100
-# (x, y) pairs whose P(x > y) the aggregate reports: SkiMo against SPiRL (the paper's claim), and SkiMo
-# against SkiMo with its authors' settings (the evidence for skimo.yml's deviations)
-IMPROVEMENT_PAIRS = (("skimo", "spirl"), ("skimo", "skimo_authors"))
+# (x, y) pairs whose P(x > y) the aggregate reports: SkiMo against SPiRL (the paper's claim), SkiMo against
+# SkiMo with its authors' settings (the evidence for skimo.yml's deviations), and the two candidate changes of
+# skimo against it (its skills pretrained longer, its plans scored without log pi)
+IMPROVEMENT_PAIRS = (
+    ("skimo", "spirl"),
+    ("skimo", "skimo_authors"),
+    ("skimo_long", "skimo"),
+    ("skimo_no_log_pi", "skimo"),
+)
 
 
 def p_improvement_key(x: str, y: str, training_episodes: bool = False) -> str:

@@ -52,7 +52,7 @@ from sb3_skills.experiment.run_folder import (
     scan_runs,
 )
 
-DEFAULT_ALGOS = tuple(ALGOS)  # the table's order: the most valuable cells first
+DEFAULT_ALGOS = tuple(ALGOS)  # the table's order (benchmarks/comparison.yml orders the README's grid)
 LOCK_FILE = ".benchmark.lock"
 GRID_FILE = "grid.yml"  # an entry per invocation (per wave of a grid file): time, command, machine
 RESULTS = ("done", "failed", "lost", "interrupted")  # how a job of the grid can end

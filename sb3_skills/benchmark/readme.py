@@ -194,7 +194,7 @@ def speed_lines(bench: Path) -> list[str]:
     pretrain = [
         f"{LABELS.get(k, k)}: {v['pretrain_minutes']:.0f} min for {v['pretrain_steps'] / 1000:g}k steps"
         for k, v in skills.items()
-        if isinstance(v, dict) and "pretrain_minutes" in v
+        if isinstance(v, dict) and None not in (v.get("pretrain_minutes"), v.get("pretrain_steps"))
     ]
     if pretrain:
         lines.append(f"- skill pretraining: {'; '.join(pretrain)} (`benchmarks/skills.json`)")

@@ -19,7 +19,8 @@ Adding an algorithm is one :class:`AlgoSpec` entry in ``_SPECS`` below::
     )
 
 Hyperparameters are checked against ``algo_class.__init__``, so an entry needs nothing else. The order of
-``_SPECS`` is the order of the comparison grid, its tables and its plots.
+``_SPECS`` is the order of the tables and plots, and of ``scripts/benchmark.py``'s runs without ``--grid``
+(``benchmarks/comparison.yml`` orders the README's comparison itself).
 """
 
 from __future__ import annotations
@@ -154,8 +155,8 @@ _SPECS = [
         skill_method="skimo",
         takes_skills=True,
         config="skimo",
-        # the one of skimo's five deviations that costs arithmetic (a third of a decision's), back at SkiMo's
-        # code: whether the other four suffice on this maze
+        # the one of skimo's five deviations that costs arithmetic (a third of a decision's FLOPs), back at
+        # SkiMo's code: whether the other four suffice on this maze
         kwargs={"planner_kwargs": {"actor_prior_coef": 0.0}},
     ),
     AlgoSpec(
