@@ -323,10 +323,14 @@ def test_world_model_fast_paths_equal_the_plain_ones(device, kernel, monkeypatch
     with th.inference_mode():
         latents, rewards = model.rollout(h, z)
         q, pi = model.Q(latents, z[..., :1, :].expand(-1, -1, 5, -1), both=True), model.pi(latents)
+        # one h for all rollouts (one env's candidates): the first layer's h part is made once
+        one_start = model.rollout(h[:1], z[:1])
     plain_latents, plain_rewards = WorldModel.rollout(model, h, z)
     assert latents.shape == (2, 7, 5, 128) and rewards.shape == (2, 7, 4)
     th.testing.assert_close(latents, plain_latents.detach(), rtol=1e-5, atol=1e-5)
     th.testing.assert_close(rewards, plain_rewards.detach(), rtol=1e-5, atol=1e-5)
+    th.testing.assert_close(one_start[0], plain_latents[:1].detach(), rtol=1e-5, atol=1e-5)
+    th.testing.assert_close(one_start[1], plain_rewards[:1].detach(), rtol=1e-5, atol=1e-5)
     plain_q = model.Q(latents.clone(), z[..., :1, :].expand(-1, -1, 5, -1).clone(), both=True)
     th.testing.assert_close(q, plain_q.detach(), rtol=1e-5, atol=1e-5)
     th.testing.assert_close(pi.base_mean, model.pi(latents.clone()).base_mean.detach(), rtol=1e-5, atol=1e-5)

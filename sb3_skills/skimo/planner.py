@@ -180,13 +180,18 @@ class CEMPlanner:
         self, latents: th.Tensor, rewards: th.Tensor, z: th.Tensor, generator: th.Generator | None
     ) -> th.Tensor:
         """v = sum_t gamma^t [R(h_t, z_t) + c log pi(z_t|h_t)] + gamma^T min_q Q_q(h_T, pi(h_T)) of candidates
-        z (..., T, zdim) from their rollout's latents h_{0:T} (..., T + 1, hdim) and rewards R(h_t, z_t)
-        (..., T), with c = ``actor_prior_coef``."""
+        z (B, N, T, zdim) from their rollout's latents h_{0:T} (B, N, T + 1, hdim), whose h_0 is the same for
+        all N candidates of a row, and rewards R(h_t, z_t) (B, N, T), with c = ``actor_prior_coef``."""
         horizon = z.shape[-2]
         discount = self.config.gamma ** th.arange(horizon + 1, device=z.device)
         step_value = rewards
         if self.config.actor_prior_coef:
-            log_pi = self.model.pi(latents[..., :horizon, :]).log_prob(z)
+            # pi(.|h_0) once per row, not once per candidate: at the short horizons of a run's start the
+            # actor at h_0 is a large part of the decision's arithmetic
+            log_pi = self.model.pi(latents[:, :1, 0]).log_prob(z[:, :, 0]).unsqueeze(-1)
+            if horizon > 1:
+                log_pi_after = self.model.pi(latents[:, :, 1:horizon]).log_prob(z[:, :, 1:])
+                log_pi = th.cat([log_pi, log_pi_after], -1)
             step_value = step_value + self.config.actor_prior_coef * log_pi
         h_end = latents[..., horizon, :]
         end_value = self.model.Q(h_end, _sample(self.model.pi(h_end), generator))

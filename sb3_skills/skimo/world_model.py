@@ -236,8 +236,9 @@ class SkillWorldModel(nn.Module):
         :meth:`reward` to float32 rounding, and is faster: activations are feature-major, (features,
         candidates), so that every product W x + b reads and writes whole contiguous blocks; the states
         [h_t; z_t] of all steps share one buffer that D writes h_{t+1} into (no concatenation per step); D's
-        and R's first layers, which both read it, are one product over their stacked weights; and the hidden
-        layers are computed in place, in buffers allocated once.
+        and R's first layers, which both read it, are one product over their stacked weights; where one h
+        starts every rollout (the planner's candidates for one env), that product's h part at t = 0 is made
+        once, as a bias of the z part; and the hidden layers are computed in place, in buffers allocated once.
         """
         lead = th.broadcast_shapes(h.shape[:-1], z.shape[:-2])
         (horizon, zdim), hdim, n = z.shape[-2:], h.shape[-1], math.prod(lead)
@@ -256,7 +257,12 @@ class SkillWorldModel(nn.Module):
         buffers, scratch = pair.unbind(), pair.view(2 * width, n)
         steps, next_latents = states.unbind(), states[1:, :hdim].unbind()
         for t, reward_t in enumerate(rewards.unbind()):
-            linear_elu_(*first, steps[t], hidden, scratch)
+            if t == 0 and h[..., 0].numel() == 1:  # W [h_0; z_0] + b = W_z z_0 + (W_h h_0 + b)
+                weight, bias = first
+                start_bias = th.addmm(bias, weight[:, :hdim], h.reshape(hdim, 1))
+                linear_elu_(weight[:, hdim:], start_bias, steps[0][hdim:], hidden, scratch)
+            else:
+                linear_elu_(*first, steps[t], hidden, scratch)
             _mlp_(d_hidden, dynamics_layers, buffers, out=next_latents[t])
             _mlp_(r_hidden, reward_layers, buffers, out=reward_t)
         latents = states[:, :hdim].permute(2, 0, 1).view(*lead, horizon + 1, hdim)
