@@ -279,14 +279,15 @@ def random_world_model(device, obs_dim=6, latent_dim=10):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("settings", [TDMPC, ACTOR_IN_THE_PLAN], ids=["skimo_authors", "skimo"])
 @pytest.mark.parametrize("explore", [True, False], ids=["explore", "deterministic"])
-def test_optimised_planner_plans_what_a_plain_one_does_on_the_same_noise(device, settings, explore):
+@pytest.mark.parametrize("batch", [3, 1], ids=["3 envs", "1 env"])  # 1: the rollouts share one start
+def test_optimised_planner_plans_what_a_plain_one_does_on_the_same_noise(device, settings, explore, batch):
     model = random_world_model(device)
     config = PlannerConfig(
         n_samples=64, n_policy=6, n_elites=12, iterations=3, horizon=5, schedule_steps=10, **settings
     )
-    obs = th.randn(3, 6, generator=th.Generator().manual_seed(1)).to(device)
-    warm_start = th.randn(3, 5, 10, generator=th.Generator().manual_seed(2)).clamp(-1, 1).to(device)
-    warm_start[1] = 0.0  # an episode start
+    obs = th.randn(batch, 6, generator=th.Generator().manual_seed(1)).to(device)
+    warm_start = th.randn(batch, 5, 10, generator=th.Generator().manual_seed(2)).clamp(-1, 1).to(device)
+    warm_start[1:2] = 0.0  # an episode start
     for env_steps, warm in [(4, None), (20, warm_start)]:  # horizon 3 on a cold start, then 5 warm
         planned = CEMPlanner(model, 10, config).plan(
             obs, env_steps, warm, explore, th.Generator(device).manual_seed(3)
@@ -295,7 +296,7 @@ def test_optimised_planner_plans_what_a_plain_one_does_on_the_same_noise(device,
             model, 10, config, obs, env_steps, warm, explore, th.Generator(device).manual_seed(3)
         )
         horizon = config.horizon_at(env_steps)
-        assert planned[0].device.type == device and planned[1].shape == (3, 5, 10)
+        assert planned[0].device.type == device and planned[1].shape == (batch, 5, 10)
         # float32 rounding (measured: 4e-7); with the log pi term, which reaches 100 here, the values differ
         # by ~1e-6 relative between the paths, and the softmax over 0.5 v passes that on to the means (1.5e-4)
         atol = 1e-3 if config.actor_prior_coef else 1e-5
