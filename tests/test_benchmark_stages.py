@@ -48,11 +48,12 @@ def test_the_stages_of_a_grid_file_and_their_waves(tmp_path):
     # score without log pi) with the reruns of the records that predate the training episodes (SPiRL, SAC on
     # skills) after them, then SkiMo to 1M with the rest, then SkiMo to 1.5M
     shipped = waves(read_grid_file(COMPARISON, base))
-    assert [len(wave) for wave in shipped] == [7, 3, 1]
+    assert [len(wave) for wave in shipped] == [8, 3, 1]
     assert [(s.algos, s.seeds) for s in shipped[0]] == [
         *((("skimo", "skimo_authors"), (seed,)) for seed in range(3)),
-        (("skimo_long",), tuple(range(3))),
+        (("skimo_long",), (0, 1)),
         (("skimo_no_log_pi",), tuple(range(3))),
+        (("skimo_long",), (2,)),
         (("spirl",), tuple(range(5))),
         (("skill_sac",), tuple(range(3))),
     ]
