@@ -9,16 +9,11 @@
 - {algos: [skimo, skimo_authors], seeds: [0], n_timesteps: 500000}
 - {algos: [skimo, skimo_authors], seeds: [1], n_timesteps: 500000}
 - {algos: [skimo, skimo_authors], seeds: [2], n_timesteps: 500000}
-# SkiMo on its skill model pretrained longer (70k steps against 40k; latent rollout error 0.84 cells after 10
-# skills against 0.93, benchmarks/skills.json), 3 seeds to 0.5M against skimo's above: whether it becomes
-# skimo's checkpoint before the 1M wave. Its third seed comes after skimo_no_log_pi's: at 0.3M its first two
-# seeds' training episodes reached the goal in 2-10% of each 100k env steps, skimo's three in 17-33%
-- {algos: [skimo_long], seeds: [0, 1], n_timesteps: 500000}
 # SkiMo without the log pi term in the plan's score (SkiMo's code's score, R and Q alone, and a third fewer
 # planning FLOPs), its other four deviations kept, 3 seeds to 0.5M against skimo's: whether that one
-# deviation is needed once the catch-up updates are in
+# deviation is needed once the catch-up updates are in. (SkiMo on the 70k-step skill model, skimo_long, was
+# decided at 0.35M, where its run folders were lost: below skimo at every budget it reached; docs/deviations.md)
 - {algos: [skimo_no_log_pi], seeds: 3, n_timesteps: 500000}
-- {algos: [skimo_long], seeds: [2], n_timesteps: 500000}
 # SPiRL's and SkillSAC's records predate the training episodes: run again (about 4 h of a core in all, in
 # runs of 0.3-0.7 h), on the core the 0.5M comparison leaves free while its last run ends
 - {algos: [spirl], seeds: 5, n_timesteps: 2000000}

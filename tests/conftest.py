@@ -3,6 +3,7 @@ head that the tests of the grid on Ray share."""
 
 import contextlib
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -72,11 +73,20 @@ def end_session(sid: int, grace_s: float = 5.0) -> None:
 
 
 @pytest.fixture(scope="session")
-def ray_head() -> Iterator[str]:
+def ray_head(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """The address of a Ray cluster's head on this machine, as `ray start --head` starts one (127.0.0.1, free
     ports, two CPUs), whose workers import this checkout. It runs in a session of its own, whose processes
     (the head's services, its workers and their runs) are ended after the last test, whatever happened: not
-    with `ray stop`, which would end every Ray process of the machine, another test process's too."""
+    with `ray stop`, which would end every Ray process of the machine, another test process's too.
+
+    Recent Ray releases (2.61 here) refuse `ray start` without an authentication token (``ray.init`` of a local instance
+    makes its own): the cluster and the tests' clients read one of the test session's own from
+    ``RAY_AUTH_TOKEN_PATH``, which earlier releases ignore, so the user's ``~/.ray`` is neither read nor
+    written."""
+    token = tmp_path_factory.mktemp("ray") / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    monkeypatch = pytest.MonkeyPatch()
+    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))  # for the clients this process and its scripts start
     port = free_port()
     command = [
         str(Path(sys.executable).with_name("ray")), "start", "--head", "--node-ip-address=127.0.0.1",
@@ -95,6 +105,7 @@ def ray_head() -> Iterator[str]:
     finally:
         start.kill()
         end_session(start.pid)
+        monkeypatch.undo()
 
 
 @pytest.fixture
