@@ -79,14 +79,15 @@ def ray_head(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     (the head's services, its workers and their runs) are ended after the last test, whatever happened: not
     with `ray stop`, which would end every Ray process of the machine, another test process's too.
 
-    Recent Ray releases (2.61 here) refuse `ray start` without an authentication token (``ray.init`` of a local instance
-    makes its own): the cluster and the tests' clients read one of the test session's own from
-    ``RAY_AUTH_TOKEN_PATH``, which earlier releases ignore, so the user's ``~/.ray`` is neither read nor
-    written."""
+    Recent Ray releases (2.61 here) refuse `ray start` without an authentication token (``ray.init`` of a
+    local instance makes its own): the cluster and the tests' clients read one of the test session's own
+    from ``RAY_AUTH_TOKEN_PATH``, which earlier releases ignore, so the user's ``~/.ray`` is neither read
+    nor written."""
     token = tmp_path_factory.mktemp("ray") / "auth_token"
     token.write_text(secrets.token_hex(32))
     monkeypatch = pytest.MonkeyPatch()
-    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))  # for the clients this process and its scripts start
+    # for the clients that this process and the scripts it starts make
+    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))
     port = free_port()
     command = [
         str(Path(sys.executable).with_name("ray")), "start", "--head", "--node-ip-address=127.0.0.1",
