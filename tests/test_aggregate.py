@@ -635,3 +635,22 @@ def test_the_aggregate_script_runs_on_a_grid_and_prints_both_comparisons(tmp_pat
     success = json.loads(out.read_text())
     assert success["skimo"]["500000"]["iqm"] == pytest.approx(0.8)
     assert json.loads(curves_out.read_text())["spirl"]["iqm"] == pytest.approx([0.2])
+
+
+def test_the_table_says_how_far_the_runs_that_stopped_short_of_a_budget_got():
+    """A row whose runs have not reached a budget says, in the first such cell, how many seeds got how far;
+    cells with a value, later cells and algorithms without runs stay as they are."""
+    empty = {"iqm": None, "n_seeds": 0, "training_episodes": {"iqm": None, "n_seeds": 0}}
+    done = {"iqm": 0.5, "ci_low": 0.4, "ci_high": 0.6, "n_seeds": 2, "training_episodes": {"iqm": None}}
+    success = {
+        "skimo": {"500000": done, "1000000": empty, "1500000": empty},
+        "skimo_long": {"500000": empty, "1000000": empty, "1500000": empty},
+        "protocol": {"env_steps_reached": {"skimo": [500_004, 500_090], "skimo_long": [357_564, 354_691]}},
+    }
+    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in readme.success_table(success)[2:]}
+    assert rows["SkiMo"][0].startswith("train. not recorded") and "reached" not in rows["SkiMo"][0]
+    assert rows["SkiMo"][1] == "- (paper: 0.57); 2 seeds reached 0.5M"
+    assert rows["SkiMo"][2] == "- (paper: 0.96) |"
+    assert rows["SkiMo on longer-pretrained skills"][0] == "-; 2 seeds reached 0.35-0.36M"
+    assert "reached" not in rows["SkiMo on longer-pretrained skills"][1]
+    assert not any("reached" in cell for cell in rows["SAC (flat)"])

@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from sb3_skills.benchmark.aggregate import IMPROVEMENT_PAIRS, RESERVED_KEYS, p_improvement_key
+from sb3_skills.benchmark.aggregate import BUDGET_SLACK, IMPROVEMENT_PAIRS, RESERVED_KEYS, p_improvement_key
 from sb3_skills.common.errors import UserError
 from sb3_skills.experiment.algos import ALGOS
 
@@ -78,10 +78,22 @@ def success_table(success: dict[str, Any]) -> list[str]:
         "| algorithm | " + " | ".join(f"{_steps(b)} env steps" for b in budgets) + " |",
         "|---|" + "---|" * len(budgets),
     ]
+    reached = success.get("protocol", {}).get("env_steps_reached", {})
     for algo in algos:
         cells = [_cell(success.get(algo, {}).get(b, {}), PAPER.get(algo, {}).get(b)) for b in budgets]
+        # the first budget beyond every run of the algorithm says how far its runs got
+        runs = reached.get(algo, [])
+        beyond = [i for i, b in enumerate(budgets) if runs and max(runs) < int(b) - BUDGET_SLACK]
+        if beyond:
+            cells[beyond[0]] += f"; {len(runs)} seed{'s' if len(runs) != 1 else ''} reached {_reach(runs)}"
         lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
     return lines
+
+
+def _reach(env_steps: list[int]) -> str:
+    """How far runs got: ``[357_564, 354_691]`` -> ``0.35-0.36M``, one value where all round alike."""
+    low, high = (_steps(round(s, -4)) for s in (min(env_steps), max(env_steps)))
+    return low if low == high else f"{low[:-1]}-{high}"
 
 
 def _p_improvement_line(success: dict[str, Any], x: str, y: str, training_episodes: bool) -> list[str]:
