@@ -9,11 +9,11 @@
 - {algos: [skimo, skimo_authors], seeds: [0], n_timesteps: 500000}
 - {algos: [skimo, skimo_authors], seeds: [1], n_timesteps: 500000}
 - {algos: [skimo, skimo_authors], seeds: [2], n_timesteps: 500000}
-# SkiMo without the log pi term in the plan's score (SkiMo's code's score, R and Q alone, and a third fewer
-# planning FLOPs), its other four deviations kept, 3 seeds to 0.5M against skimo's: whether that one
-# deviation is needed once the catch-up updates are in. (SkiMo on the 70k-step skill model, skimo_long, was
-# decided at 0.35M, where its run folders were lost: below skimo at every budget it reached; docs/deviations.md)
-- {algos: [skimo_no_log_pi], seeds: 3, n_timesteps: 500000}
+# SkiMo with log pi in the plan's score (skimo's score until SkiMo's code's, R and Q alone, was measured not
+# to fail without it; a third more planning FLOPs), 3 seeds to 0.5M against skimo's: the evidence for that
+# decision. (SkiMo on the 70k-step skill model, skimo_long, was decided at 0.35M, where its run folders were
+# lost: below the skimo of then at every budget it reached; docs/deviations.md)
+- {algos: [skimo_log_pi], seeds: 3, n_timesteps: 500000}
 # SPiRL's and SkillSAC's records predate the training episodes: run again (about 4 h of a core in all, in
 # runs of 0.3-0.7 h), on the core the 0.5M comparison leaves free while its last run ends
 - {algos: [spirl], seeds: 5, n_timesteps: 2000000}

@@ -29,8 +29,8 @@ The hyperparameters are those of ``--algo`` (default ``skimo``: its config file 
 as ``scripts/train.py --algo skimo`` runs it), its planner fields overridden by ``--planner-kwargs``
 (:class:`~sb3_skills.skimo.planner.PlannerConfig` fields as JSON). The planner of each of ``--variants``
 (default ``skimo_authors``, SkiMo's code's settings: the value without the actor's log-likelihood, samples
-from the warm-start mean at std 2, TD-MPC's exploration noise; and ``skimo_no_log_pi``, skimo's planner with
-only its value changed to the code's), with the same ``--planner-kwargs``, is measured too, under
+from the warm-start mean at std 2, TD-MPC's exploration noise; and ``skimo_log_pi``, skimo's planner with
+the actor's log-likelihood added to its value), with the same ``--planner-kwargs``, is measured too, under
 ``variants``; its ``estimated_minutes_per_1m_env_steps`` counts ``--algo``'s update cost.
 
 On CPU with one torch thread (``--num-threads``, default 1) times are the process's CPU time: on a machine
@@ -205,8 +205,8 @@ def main() -> None:
     parser.add_argument(
         "--variants",
         nargs="*",
-        default=["skimo_authors", "skimo_no_log_pi"],
-        help="algorithms whose planners are measured too (default: skimo_authors skimo_no_log_pi)",
+        default=["skimo_authors", "skimo_log_pi"],
+        help="algorithms whose planners are measured too (default: skimo_authors skimo_log_pi)",
     )
     parser.add_argument("--decisions", type=int, default=20, help="timed decisions at full settings")
     parser.add_argument(

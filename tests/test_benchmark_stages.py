@@ -44,14 +44,14 @@ def test_the_stages_of_a_grid_file_and_their_waves(tmp_path):
     assert all(s.eval_episodes == 5 and s.log_folder == base.log_folder for s in stages)  # the rest: base's
     # the third stage continues runs of the first, so it waits for the first two to end
     assert [[s.n_timesteps for s in wave] for wave in waves(stages)] == [[1000, 2000, 500], [3000]]
-    # the shipped comparison: SkiMo's decision runs (its authors' settings, its score without log pi) with
+    # the shipped comparison: SkiMo's decision runs (its authors' settings, its score with log pi) with
     # the reruns of the records that predate the training episodes (SPiRL, SAC on
     # skills) after them, then SkiMo to 1M with the rest, then SkiMo to 1.5M
     shipped = waves(read_grid_file(COMPARISON, base))
     assert [len(wave) for wave in shipped] == [6, 3, 1]
     assert [(s.algos, s.seeds) for s in shipped[0]] == [
         *((("skimo", "skimo_authors"), (seed,)) for seed in range(3)),
-        (("skimo_no_log_pi",), tuple(range(3))),
+        (("skimo_log_pi",), tuple(range(3))),
         (("spirl",), tuple(range(5))),
         (("skill_sac",), tuple(range(3))),
     ]

@@ -312,14 +312,15 @@ def test_every_entry_on_skills_ships_a_checkpoint_of_its_method():
 
 
 def test_the_skimo_variants_change_only_what_their_entry_says():
-    """skimo_no_log_pi is skimo.yml with the plan's score alone changed, skimo_long skimo.yml as it is."""
+    """skimo_log_pi is skimo.yml with the plan's score alone changed, skimo_long skimo_log_pi's settings on its
+    own skills."""
     from sb3_skills.experiment.hyperparams import algo_hyperparams
 
     skimo = algo_hyperparams(get_algo("skimo"), MAZE)
-    assert algo_hyperparams(get_algo("skimo_long"), MAZE) == skimo
-    no_log_pi = algo_hyperparams(get_algo("skimo_no_log_pi"), MAZE)
-    assert skimo["planner_kwargs"]["actor_prior_coef"] == 1.0
-    assert no_log_pi == {**skimo, "planner_kwargs": {**skimo["planner_kwargs"], "actor_prior_coef": 0.0}}
+    log_pi = algo_hyperparams(get_algo("skimo_log_pi"), MAZE)
+    assert skimo["planner_kwargs"]["actor_prior_coef"] == 0.0
+    assert log_pi == {**skimo, "planner_kwargs": {**skimo["planner_kwargs"], "actor_prior_coef": 1.0}}
+    assert algo_hyperparams(get_algo("skimo_long"), MAZE) == log_pi
 
 
 def test_params_change_a_dict_of_the_config_key_by_key():
@@ -329,7 +330,7 @@ def test_params_change_a_dict_of_the_config_key_by_key():
     argv = ["--algo", "skimo", "-n", "1000", "-params", "planner_kwargs:{'horizon': 5}", "gamma:0.9"]
     changed = run_hyperparams(get_algo("skimo"), train_parser().parse_args(argv))
     assert changed["planner_kwargs"] == {**shipped["planner_kwargs"], "horizon": 5}
-    assert changed["planner_kwargs"]["actor_prior_coef"] == 1.0 and changed["gamma"] == 0.9
+    assert changed["planner_kwargs"]["init_from_actor"] is True and changed["gamma"] == 0.9
     assert changed["n_timesteps"] == 1000 and shipped["n_timesteps"] == 1_500_000
     authors_argv = train_parser().parse_args(["--algo", "skimo_authors"])
     authors = run_hyperparams(get_algo("skimo_authors"), authors_argv)

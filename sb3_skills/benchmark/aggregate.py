@@ -44,13 +44,13 @@ from sb3_skills.experiment.run_folder import best_run, runs_by_key, scan_runs
 # H = 10 env steps, for up to 10 envs
 BUDGET_SLACK = 100
 # (x, y) pairs whose P(x > y) the aggregate reports: SkiMo against SPiRL (the paper's claim), SkiMo against
-# SkiMo with its authors' settings (the evidence for skimo.yml's deviations), and the two candidate changes of
-# skimo against it (its skills pretrained longer, its plans scored without log pi)
+# SkiMo with its authors' settings (the evidence for skimo.yml's deviations), SkiMo with log pi in its score
+# against SkiMo, and the longer-pretrained skills against the same planner on the shipped ones
 IMPROVEMENT_PAIRS = (
     ("skimo", "spirl"),
     ("skimo", "skimo_authors"),
-    ("skimo_long", "skimo"),
-    ("skimo_no_log_pi", "skimo"),
+    ("skimo_log_pi", "skimo"),
+    ("skimo_long", "skimo_log_pi"),
 )
 
 

@@ -44,7 +44,7 @@ default: &default
     schedule_steps: 1000000       # skimo_maze.yaml horizon_step and std_step
     init_from_actor: true         # ours: samples start at the actor trajectories (skimo_agent.py: at std max_std)
     exploration_noise: false      # ours: the drawn elite as it is (skimo_agent.py adds N(0, std^2) in training)
-    actor_prior_coef: 1.0         # ours: the score adds sum gamma^t log pi (skimo_agent.py: R and Q alone)
+    actor_prior_coef: 0.0         # skimo_agent.py: R and Q alone (skimo_log_pi adds sum gamma^t log pi)
 
 sb3_skills/PointMaze40-v0:
   <<: *default

@@ -143,21 +143,23 @@ _SPECS = [
         skill_method="skimo",
         takes_skills=True,
         # skimo's pretraining recipe (seed 0, batch 64, constant learning rate) run to 70k steps, not 40k;
-        # the authors' maze model trained 140k steps at batch 512
+        # the authors' maze model trained 140k steps at batch 512. It plans as skimo did when it ran, with
+        # log pi in the score: skimo_log_pi on these skills
         checkpoint="skimo_long.safetensors",
         config="skimo",
+        kwargs={"planner_kwargs": {"actor_prior_coef": 1.0}},
     ),
     AlgoSpec(
-        "skimo_no_log_pi",
+        "skimo_log_pi",
         SkiMo,
-        "SkiMo, plans scored by R and Q alone",
+        "SkiMo, plans scored with log pi too",
         "tab:red",
         skill_method="skimo",
         takes_skills=True,
         config="skimo",
-        # the one of skimo's five deviations that costs arithmetic (a third of a decision's FLOPs), back at
-        # SkiMo's code: whether the other four suffice on this maze
-        kwargs={"planner_kwargs": {"actor_prior_coef": 0.0}},
+        # skimo's score until SkiMo's code's (R and Q alone) was measured not to fail without it
+        # (docs/deviations.md): the one deviation that cost arithmetic, a third of a decision's FLOPs
+        kwargs={"planner_kwargs": {"actor_prior_coef": 1.0}},
     ),
     AlgoSpec(
         "spirl",

@@ -17,10 +17,10 @@ R along a skill sequence; :class:`WorldModel`). A decision from an observation s
    ``deterministic_elite=False`` a deterministic decision is the first skill of the mean instead. The mean,
    shifted by one skill, warm-starts the next decision.
 
-The defaults are SkiMo's code's (``--algo skimo_authors``). ``init_from_actor``, ``actor_prior_coef > 0`` and
-no exploration noise bring the actor into the plan, as ``--algo skimo`` plans: with the code's settings the
-planner climbed the errors of the reward and value heads on this maze and never learned it
-(docs/deviations.md has the measurements).
+The defaults are SkiMo's code's (``--algo skimo_authors``). ``init_from_actor`` and no exploration noise bring
+the actor into the plan, as ``--algo skimo`` plans (``actor_prior_coef > 0`` too, as ``--algo skimo_log_pi``):
+with the code's settings the planner climbed the errors of the reward and value heads on this maze and never
+learned it (docs/deviations.md has the measurements).
 
 Everything is batched over envs and candidates; the Python loops are the iterations, the actor trajectories'
 steps and, inside the model's ``rollout``, the candidates' steps. Nothing in a decision reads a tensor back to

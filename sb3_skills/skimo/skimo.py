@@ -16,7 +16,7 @@ h_{i+1} = D(h_i, z_i):
 The same class gives the ablations: ``use_planner=False`` (skimo_no_cem, acts with the actor), a checkpoint
 pretrained without joint training (skimo_no_joint), and ``skills=None`` (flat TD-MPC: H = 1 in the raw action
 space, world model from scratch, prior the squashed N(0, I)); and the variants of sb3_skills.experiment.algos
-(skimo_authors, skimo_long, skimo_no_log_pi).
+(skimo_authors, skimo_long, skimo_log_pi).
 """
 
 from __future__ import annotations
