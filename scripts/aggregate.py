@@ -12,8 +12,9 @@ benchmarks/maze_success.json: for each algorithm and budget (env steps, "500000"
 training episodes (the SkiMo paper's protocol, for the runs recorded with them) under ``training_episodes``;
 ``p_improvement_skimo_vs_spirl`` (``value``, its interval, the ``budget``: the largest where both have runs)
 and ``p_improvement_skimo_vs_spirl_training_episodes``, the same of SkiMo against SkiMo with its
-authors' settings (``p_improvement_skimo_vs_skimo_authors[_training_episodes]``), of ``skimo_log_pi`` against
-SkiMo (``p_improvement_skimo_log_pi_vs_skimo``, ...) and of ``skimo_long`` against ``skimo_log_pi``; ``protocol``.
+authors' settings (``p_improvement_skimo_vs_skimo_authors[_training_episodes]``), of ``skimo_log_pi``
+against SkiMo (``p_improvement_skimo_log_pi_vs_skimo``, ...) and of ``skimo_long`` against ``skimo_log_pi``;
+``protocol``.
 benchmarks/maze_curves.json: the IQM and interval against env steps (of the training episodes under
 ``training_episodes``), which scripts/plot.py draws. Partial grids aggregate too: a run counts at the
 budgets it has reached. The bootstrap is seeded, so the same runs give the same file.

@@ -543,8 +543,8 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
     ) in section
     # no skimo_long runs: its pair is in the JSON with no value
     assert (
-        "Probability that a SkiMo on longer-pretrained skills run beats a SkiMo, plans scored with log pi too "
-        "run on the evaluations "
+        "Probability that a SkiMo on longer-pretrained skills run beats a SkiMo with log pi in its plans' "
+        "score run on the evaluations "
         "(rliable's probability of improvement): not computed yet"
     ) in section
     (bench / "maze_success.json").write_text(json.dumps({**success, P_IMPROVEMENT_KEY: None}))

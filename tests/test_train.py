@@ -312,8 +312,8 @@ def test_every_entry_on_skills_ships_a_checkpoint_of_its_method():
 
 
 def test_the_skimo_variants_change_only_what_their_entry_says():
-    """skimo_log_pi is skimo.yml with the plan's score alone changed, skimo_long skimo_log_pi's settings on its
-    own skills."""
+    """skimo_log_pi is skimo.yml with the plan's score alone changed, skimo_long skimo_log_pi's settings on
+    its own skills."""
     from sb3_skills.experiment.hyperparams import algo_hyperparams
 
     skimo = algo_hyperparams(get_algo("skimo"), MAZE)

@@ -152,7 +152,7 @@ _SPECS = [
     AlgoSpec(
         "skimo_log_pi",
         SkiMo,
-        "SkiMo, plans scored with log pi too",
+        "SkiMo with log pi in its plans' score",
         "tab:red",
         skill_method="skimo",
         takes_skills=True,
