@@ -100,8 +100,9 @@ _SPECS = [
         skill_method="skimo",
         takes_skills=True,
         config="skimo",
-        # SkiMo's code where skimo.yml deviates from it: E fine-tuned, samples from the warm start at std 2, a
-        # score of R and Q alone, the drawn elite plus N(0, std^2) in training, the std floor from 0.5
+        # SkiMo's code where skimo.yml deviates from it: E fine-tuned, samples from the warm start at std 2,
+        # the drawn elite plus N(0, std^2) in training, the std floor from 0.5; and its score of R and Q
+        # alone, which skimo.yml shares since log pi left it
         kwargs={
             "train_encoder": True,
             "planner_kwargs": {
