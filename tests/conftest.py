@@ -85,28 +85,31 @@ def ray_head(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     nor written."""
     token = tmp_path_factory.mktemp("ray") / "auth_token"
     token.write_text(secrets.token_hex(32))
-    monkeypatch = pytest.MonkeyPatch()
-    # for the clients that this process and the scripts it starts make
-    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))
-    port = free_port()
-    command = [
-        str(Path(sys.executable).with_name("ray")), "start", "--head", "--node-ip-address=127.0.0.1",
-        f"--port={port}", "--num-cpus=2", "--num-gpus=0", "--include-dashboard=false",
-        "--disable-usage-stats",
-        f"--ray-client-server-port={free_port()}", f"--dashboard-agent-listen-port={free_port()}",
-    ]  # fmt: skip
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    start = subprocess.Popen(
-        command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
-    )
-    try:
-        output, _ = start.communicate(timeout=180)
-        assert start.returncode == 0, output
-        yield f"127.0.0.1:{port}"
-    finally:
-        start.kill()
-        end_session(start.pid)
-        monkeypatch.undo()
+    with pytest.MonkeyPatch.context() as monkeypatch:  # also for the clients of this process and its scripts
+        monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))
+        port = free_port()
+        command = [
+            str(Path(sys.executable).with_name("ray")), "start", "--head", "--node-ip-address=127.0.0.1",
+            f"--port={port}", "--num-cpus=2", "--num-gpus=0", "--include-dashboard=false",
+            "--disable-usage-stats",
+            f"--ray-client-server-port={free_port()}", f"--dashboard-agent-listen-port={free_port()}",
+        ]  # fmt: skip
+        env = {**os.environ, "PYTHONPATH": str(REPO)}
+        start = subprocess.Popen(
+            command,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
+        try:
+            output, _ = start.communicate(timeout=180)
+            assert start.returncode == 0, output
+            yield f"127.0.0.1:{port}"
+        finally:
+            start.kill()
+            end_session(start.pid)
 
 
 @pytest.fixture

@@ -648,10 +648,13 @@ def test_the_table_says_how_far_the_runs_that_stopped_short_of_a_budget_got():
         "skimo_long": {"500000": empty, "1000000": empty, "1500000": empty},
         "protocol": {"env_steps_reached": {"skimo": [500_004, 500_090], "skimo_long": [357_564, 354_691]}},
     }
-    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in readme.success_table(success)[2:]}
+    rows = {}
+    for line in readme.success_table(success)[2:]:
+        label, *cells = line.strip("| ").split(" | ")
+        rows[label] = cells
     assert rows["SkiMo"][0].startswith("train. not recorded") and "reached" not in rows["SkiMo"][0]
     assert rows["SkiMo"][1] == "- (paper: 0.57); 2 seeds reached 0.5M"
-    assert rows["SkiMo"][2] == "- (paper: 0.96) |"
+    assert rows["SkiMo"][2] == "- (paper: 0.96)"
     assert rows["SkiMo on longer-pretrained skills"][0] == "-; 2 seeds reached 0.35-0.36M"
     assert "reached" not in rows["SkiMo on longer-pretrained skills"][1]
     assert not any("reached" in cell for cell in rows["SAC (flat)"])

@@ -82,10 +82,11 @@ def success_table(success: dict[str, Any]) -> list[str]:
     for algo in algos:
         cells = [_cell(success.get(algo, {}).get(b, {}), PAPER.get(algo, {}).get(b)) for b in budgets]
         # the first budget beyond every run of the algorithm says how far its runs got
-        runs = reached.get(algo, [])
-        beyond = [i for i, b in enumerate(budgets) if runs and max(runs) < int(b) - BUDGET_SLACK]
-        if beyond:
-            cells[beyond[0]] += f"; {len(runs)} seed{'s' if len(runs) != 1 else ''} reached {_reach(runs)}"
+        runs = reached.get(algo)
+        if runs:
+            beyond = next((i for i, b in enumerate(budgets) if max(runs) < int(b) - BUDGET_SLACK), None)
+            if beyond is not None:
+                cells[beyond] += f"; {len(runs)} seed{'s' if len(runs) != 1 else ''} reached {_reach(runs)}"
         lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
     return lines
 
