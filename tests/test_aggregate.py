@@ -174,10 +174,10 @@ def test_probability_of_improvement_at_the_largest_budget_both_reached(tmp_path)
         "n_seeds": {"skimo": 5, "skimo_authors": 3},
     }
     assert result[P_IMPROVEMENT_KEY]["budget"] == 1_500_000  # unchanged
-    assert result["protocol"]["env_steps_reached"] == {
-        "skimo": [1_500_000] * 5,
-        "spirl": [2_000_000] * 4,
-        "skimo_authors": [1_000_000] * 3,
+    assert result["protocol"]["env_steps_reached"] == {  # by seed, as JSON keys them
+        "skimo": dict.fromkeys("01234", 1_500_000),
+        "spirl": dict.fromkeys("0123", 2_000_000),
+        "skimo_authors": dict.fromkeys("012", 1_000_000),
     }
 
 
@@ -586,6 +586,10 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
     with pytest.raises(ValueError, match="results:start"):
         readme.replace_section("# no markers\n", section)
     assert "No benchmark grid has been aggregated yet" in readme.render(tmp_path / "empty")
+    old_protocol = {**success["protocol"], "env_steps_reached": {"skimo": [500_000, 1_000_000]}}
+    (bench / "maze_success.json").write_text(json.dumps({**success, "protocol": old_protocol}))
+    with pytest.raises(UserError, match="predates the env steps each seed reached"):
+        readme.render(bench)
 
 
 def test_the_aggregate_pictures_are_drawn_from_the_json(tmp_path):
@@ -646,7 +650,12 @@ def test_the_table_says_how_far_the_runs_that_stopped_short_of_a_budget_got():
     success = {
         "skimo": {"500000": done, "1000000": empty, "1500000": empty},
         "skimo_long": {"500000": empty, "1000000": empty, "1500000": empty},
-        "protocol": {"env_steps_reached": {"skimo": [500_004, 500_090], "skimo_long": [357_564, 354_691]}},
+        "protocol": {
+            "env_steps_reached": {
+                "skimo": {"0": 500_004, "1": 500_090},
+                "skimo_long": {"0": 357_564, "1": 354_691},
+            }
+        },
     }
     rows = {}
     for line in readme.success_table(success)[2:]:
@@ -658,3 +667,43 @@ def test_the_table_says_how_far_the_runs_that_stopped_short_of_a_budget_got():
     assert rows["SkiMo on longer-pretrained skills"][0] == "-; 2 seeds reached 0.35-0.36M"
     assert "reached" not in rows["SkiMo on longer-pretrained skills"][1]
     assert not any("reached" in cell for cell in rows["SAC (flat)"])
+
+
+def test_the_cells_the_grid_has_still_to_fill_say_what_a_run_costs_and_whether_it_fits_a_stint():
+    """With the grid file's runs, the table marks the cells whose runs take longer than a stint at the rate
+    the algorithm's runs went, and a second table lists every algorithm with runs still to make."""
+    empty = {"iqm": None, "n_seeds": 0, "training_episodes": {"iqm": None, "n_seeds": 0}}
+    done = {"iqm": 0.5, "ci_low": 0.4, "ci_high": 0.6, "n_seeds": 2, "training_episodes": {"iqm": None}}
+    success = {
+        "skimo": {"500000": done, "1000000": empty},
+        "spirl": {"500000": done, "1000000": done},
+        "protocol": {
+            "env_steps_reached": {"skimo": {"0": 500_004, "1": 500_090, "3": 210_000}, "spirl": {"0": 1e6}},
+            "wall_clock_per_run": {  # skimo: 1M in 3.2 h, longer than a stint; spirl: 1M in 0.3 h
+                "skimo": {"median_env_steps_per_s": 87.0},
+                "spirl": {"median_env_steps_per_s": 836.8},
+            },
+        },
+    }
+    grid = {
+        "skimo": {0: 1_000_000, 1: 1_000_000, 2: 500_000, 3: 500_000},
+        "spirl": {0: 1_000_000},
+        "sac": {0: 500_000},
+    }
+    rows = {}
+    for line in readme.success_table(success, grid)[2:]:
+        label, *cells = line.strip("| ").split(" | ")
+        rows[label] = cells
+    # 0.5M: seeds 2 and 3 to run, 1.6 h each, which fits; 1M: seeds 0 and 1, 3.2 h each, which does not
+    assert not rows["SkiMo"][0].endswith(readme.LONGER_LIVED)
+    assert rows["SkiMo"][1] == f"- (paper: 0.57); 3 seeds reached 0.21-0.5M; {readme.LONGER_LIVED}"
+    assert readme.LONGER_LIVED not in " ".join(rows["SPiRL"] + rows["SAC (flat)"])  # done; not timed
+    assert readme.LONGER_LIVED not in " ".join(readme.success_table(success))  # no grid: no marks
+    remaining = readme.remaining_table(success, grid)
+    assert remaining[0].startswith("Still to run (`benchmarks/comparison.yml`)")
+    assert remaining[4:] == [
+        "| SkiMo | seeds 0-1 to 1M; seeds 2-3 to 0.5M | seeds 0-1 at 0.5M, 2 not run, 3 at 0.21M "
+        f"| about 3.2 h to 1M (87 env steps/s) | no: {readme.LONGER_LIVED}, or a GPU |",
+        "| SAC (flat) | seed 0 to 0.5M | seed 0 not run | not timed yet: no runs | - |",
+    ]  # SPiRL has nothing left to run: no row
+    assert readme.remaining_table(success, {"spirl": {0: 1_000_000}}) == []

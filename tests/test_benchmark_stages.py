@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from sb3_skills.benchmark.ray_grid import Grid, RayConfig
-from sb3_skills.benchmark.stages import read_grid_file, waves
+from sb3_skills.benchmark.stages import grid_budgets, read_grid_file, waves
 from sb3_skills.common.errors import UserError
 from tests.test_benchmark_grid import MAZE, REPO, RUN, grid_config, launched, make_run
 from tests.test_benchmark_ray import benchmark
@@ -90,6 +90,21 @@ def test_a_bad_grid_file_is_one_sentence(tmp_path, text, message):
         path.write_text(text)
     with pytest.raises(UserError, match=message):
         read_grid_file(path, grid_config(tmp_path / "logs"))
+
+
+def test_the_budget_each_run_of_a_grid_file_ends_at(tmp_path):
+    """What the README's table is to be filled with: each run's last stage's budget."""
+    path = write(
+        tmp_path / "grid.yml",
+        "- {algos: [sac, skimo], seeds: 2, n_timesteps: 1000}\n"
+        "- {algos: [skimo], seeds: [1, 4], n_timesteps: 3000}\n",
+    )
+    assert grid_budgets(path) == {"sac": {0: 1000, 1: 1000}, "skimo": {0: 1000, 1: 3000, 4: 3000}}
+    shipped = grid_budgets(COMPARISON)
+    assert shipped["skimo"] == dict.fromkeys(range(5), 1_500_000)
+    assert shipped["tdmpc"] == dict.fromkeys(range(3), 200_000)
+    with pytest.raises(UserError, match="does not exist"):
+        grid_budgets(tmp_path / "missing.yml")
 
 
 def test_a_wave_queues_its_stages_runs_in_the_files_order(tmp_path):

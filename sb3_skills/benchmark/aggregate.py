@@ -325,7 +325,8 @@ def protocol(
         "budgets": list(budgets),
         "seeds": {algo: sorted(c.seed for c in runs) for algo, runs in by_algo.items()},
         "env_steps_reached": {
-            algo: sorted(int(c.env_steps.max()) for c in runs) for algo, runs in by_algo.items()
+            algo: {str(c.seed): int(c.env_steps.max()) for c in sorted(runs, key=lambda c: c.seed)}
+            for algo, runs in by_algo.items()
         },
         "machine": machine or _machines(curves),
         "wall_clock_per_run": wall_clock,

@@ -34,7 +34,7 @@ def skip(what: str, why: str) -> None:
 def plot_sample_efficiency(curves: dict[str, Any], out: Path) -> None:
     """IQM with 95% bands against env steps, of the evaluations and (dashed) of the training episodes where
     recorded; the paper's values, of training episodes, as crosses in the algorithm's colour."""
-    fig = new_figure(figsize=(7.5, 4.5))
+    fig = new_figure(figsize=(11.5, 4.5))  # the legend, in the README's words, beside the axes
     ax = fig.subplots()
     for algo, curve in curves.items():
         if not curve["env_steps"]:
@@ -50,7 +50,8 @@ def plot_sample_efficiency(curves: dict[str, Any], out: Path) -> None:
             counts = of["n_seeds"]
             n = f"{min(counts)}-{max(counts)}" if len(set(counts)) > 1 else counts[0]
             marker = "." if len(steps) < 30 else None  # few points: show where they are
-            label = f"{algo}, {protocol} ({n} {'seed' if n == 1 else 'seeds'})"
+            name = ALGOS[algo].label if algo in ALGOS else algo
+            label = f"{name}, {protocol} ({n} {'seed' if n == 1 else 'seeds'})"
             ax.plot(steps, of["iqm"], color=color, linestyle=line, marker=marker, label=label)
             ax.fill_between(steps, of["ci_low"], of["ci_high"], color=color, alpha=alpha, linewidth=0)
         for budget, text in (ALGOS[algo].paper if algo in ALGOS else {}).items():
@@ -62,7 +63,7 @@ def plot_sample_efficiency(curves: dict[str, Any], out: Path) -> None:
     ax.plot([], [], marker="x", color="black", linestyle="none", label=paper)
     ax.set(xlabel="env steps (millions)", ylabel="success rate (IQM, 95% CI)", ylim=(-0.02, 1.02))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
 
@@ -86,7 +87,7 @@ def plot_intervals(success: dict[str, Any], out: Path) -> None:
     algos = [algo for algo in success if algo not in RESERVED_KEYS and any(
         success[algo].get(b, {}).get("n_seeds", 0) for b in budgets
     )]  # fmt: skip
-    fig = new_figure(figsize=(2.6 * len(budgets) + 1.6, 0.45 * len(algos) + 1.3))
+    fig = new_figure(figsize=(2.6 * len(budgets) + 3.6, 0.45 * len(algos) + 1.3))
     axes = fig.subplots(1, len(budgets), sharey=True, squeeze=False)
     for ax, budget in zip(axes[0], budgets):
         for y, algo in enumerate(reversed(algos)):
@@ -111,7 +112,8 @@ def plot_intervals(success: dict[str, Any], out: Path) -> None:
         ax.grid(axis="x", alpha=0.3)
         for side in ("top", "right"):
             ax.spines[side].set_visible(False)
-    axes[0][0].set_yticks(range(len(algos)), list(reversed(algos)))
+    labels = [ALGOS[algo].label if algo in ALGOS else algo for algo in reversed(algos)]
+    axes[0][0].set_yticks(range(len(algos)), labels)
     fig.supxlabel("IQM of the eval success rate over seeds, 95% stratified-bootstrap interval", fontsize=9)
     fig.tight_layout()
     fig.savefig(out, dpi=120)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_skills.benchmark.aggregate import BUDGET_SLACK, IMPROVEMENT_PAIRS, RESERVED_KEYS, p_improvement_key
+from sb3_skills.benchmark.stages import grid_budgets
 from sb3_skills.common.errors import UserError
 from sb3_skills.experiment.algos import ALGOS
 
@@ -20,6 +21,11 @@ LABELS = {spec.name: spec.label for spec in ALGOS.values()}
 # The paper's values by budget as the JSON keys them
 PAPER = {spec.name: {str(budget): text for budget, text in spec.paper.items()} for spec in ALGOS.values()}
 RLIABLE_P = "rliable's probability of improvement"
+GRID_FILE = "comparison.yml"  # in the benchmarks folder: the runs the table is to be filled with
+# The longest a process has lived on the machines the grid ran on (a session ends every process it started,
+# and no run folder has reliably survived to the next): a run that takes longer cannot finish on them.
+STINT_HOURS = 3.0
+LONGER_LIVED = "needs a longer-lived machine"
 
 
 def _load(bench: Path, name: str) -> dict[str, Any] | None:
@@ -67,9 +73,10 @@ def _cell(cell: dict[str, Any], paper: str | None) -> str:
     return f"train. {train}{paper_text}; eval. {_estimate(cell)}; {seeds}"
 
 
-def success_table(success: dict[str, Any]) -> list[str]:
+def success_table(success: dict[str, Any], grid: dict[str, dict[int, int]] | None = None) -> list[str]:
     """The markdown table: per algorithm and budget, the IQM [95% interval] of the training episodes with the
-    paper's value and of the evaluations, and the seeds."""
+    paper's value and of the evaluations, and the seeds; with the ``grid`` (:func:`grid_budgets`), the cells
+    it has still to fill whose runs take longer than a stint say so."""
     found = [key for key in success if key not in RESERVED_KEYS]
     # every algorithm of the grid, in its order, has a row: one not run yet shows as a gap
     algos = list(LABELS) + [a for a in found if a not in LABELS]
@@ -82,13 +89,90 @@ def success_table(success: dict[str, Any]) -> list[str]:
     for algo in algos:
         cells = [_cell(success.get(algo, {}).get(b, {}), PAPER.get(algo, {}).get(b)) for b in budgets]
         # the first budget beyond every run of the algorithm says how far its runs got
-        runs = reached.get(algo)
+        runs = list(reached.get(algo, {}).values())
         if runs:
             beyond = next((i for i, b in enumerate(budgets) if max(runs) < int(b) - BUDGET_SLACK), None)
             if beyond is not None:
                 cells[beyond] += f"; {len(runs)} seed{'s' if len(runs) != 1 else ''} reached {_reach(runs)}"
+        for i, budget in enumerate(budgets):
+            hours = _hours_a_seed(success, algo, int(budget))
+            if _seeds_to_run(success, grid or {}, algo, int(budget)) and hours and hours > STINT_HOURS:
+                cells[i] += f"; {LONGER_LIVED}"
         lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
     return lines
+
+
+def _seeds_to_run(
+    success: dict[str, Any], grid: dict[str, dict[int, int]], algo: str, budget: int
+) -> list[int]:
+    """The seeds the grid runs to ``budget`` or beyond whose runs have not reached it."""
+    reached = success.get("protocol", {}).get("env_steps_reached", {}).get(algo, {})
+    return [
+        seed
+        for seed, target in grid.get(algo, {}).items()
+        if target >= budget - BUDGET_SLACK and reached.get(str(seed), 0) < budget - BUDGET_SLACK
+    ]
+
+
+def _hours_a_seed(success: dict[str, Any], algo: str, budget: int) -> float | None:
+    """The hours of a core a run of ``algo`` takes from the start to ``budget`` env steps, at the rate its
+    recorded runs went; None where it has none."""
+    wall_clock = success.get("protocol", {}).get("wall_clock_per_run", {}).get(algo, {})
+    rate = wall_clock.get("median_env_steps_per_s")
+    return budget / rate / 3600 if rate else None
+
+
+def _reached_by_seed(reached: dict[str, int], seeds: list[int]) -> str:
+    """``seeds 0-2 at 0.5M, 3-4 not run``: how far each run of ``seeds`` got."""
+    groups: dict[str, list[int]] = {}
+    for seed in seeds:
+        steps = reached.get(str(seed))
+        groups.setdefault(f"at {_steps(round(steps, -4))}" if steps else "not run", []).append(seed)
+    return f"seed{'s' if len(seeds) > 1 else ''} " + ", ".join(
+        f"{_seeds(s)} {at}" for at, s in groups.items()
+    )
+
+
+def remaining_table(success: dict[str, Any], grid: dict[str, dict[int, int]]) -> list[str]:
+    """A row per algorithm the grid has runs of still to make: the grid's runs, how far each got, what a run
+    costs from the start at the rate its runs went, and whether that fits in one stint."""
+    protocol = success.get("protocol", {})
+    reached = protocol.get("env_steps_reached", {})
+    lines = []
+    for algo, targets in grid.items():
+        to_run = [s for s in targets if _seeds_to_run(success, grid, algo, targets[s])]
+        if not to_run:
+            continue
+        by_budget: dict[int, list[int]] = {}
+        for seed, target in targets.items():
+            by_budget.setdefault(target, []).append(seed)
+        runs = "; ".join(
+            f"seed{'s' if len(s) > 1 else ''} {_seeds(s)} to {_steps(b)}" for b, s in by_budget.items()
+        )
+        target = max(targets[s] for s in to_run)
+        hours = _hours_a_seed(success, algo, target)
+        if hours is None:
+            cost, fits = "not timed yet: no runs", "-"
+        else:
+            rate = protocol["wall_clock_per_run"][algo]["median_env_steps_per_s"]
+            cost = f"about {hours:.1f} h to {_steps(target)} ({rate:g} env steps/s)"
+            fits = "yes" if hours <= STINT_HOURS else f"no: {LONGER_LIVED}, or a GPU"
+        lines.append(
+            f"| {LABELS.get(algo, algo)} | {runs} | {_reached_by_seed(reached.get(algo, {}), to_run)} "
+            f"| {cost} | {fits} |"
+        )
+    if not lines:
+        return []
+    return [
+        f"Still to run (`benchmarks/{GRID_FILE}`): each run from its start, as a run whose folder is gone "
+        "starts again, at the median rate of the algorithm's recorded runs (their machines are in the "
+        f"protocol); a stint is the {STINT_HOURS:g} h a process has lived on those machines.",
+        "",
+        f"| algorithm | the grid's runs | recorded so far (runs still to make) | a run from the start | fits "
+        f"a {STINT_HOURS:g} h stint |",
+        "|---|---|---|---|---|",
+        *lines,
+    ]
 
 
 def _reach(env_steps: list[int]) -> str:
@@ -162,7 +246,7 @@ def protocol_lines(success: dict[str, Any]) -> list[str]:
             "seeds: "
             + "; ".join(
                 f"{algo} {_seeds(s)}"
-                + (f" (up to {_steps(max(reached[algo]))})" if reached.get(algo) else "")
+                + (f" (up to {_steps(max(reached[algo].values()))})" if reached.get(algo) else "")
                 for algo, s in seeds.items()
             )
         )
@@ -249,6 +333,13 @@ def render(bench: Path) -> str:
         "",
     ]
     success = _load(bench, "maze_success.json")
+    grid = grid_budgets(bench / GRID_FILE) if (bench / GRID_FILE).is_file() else {}
+    reached = (success or {}).get("protocol", {}).get("env_steps_reached", {})
+    if any(not isinstance(by_seed, dict) for by_seed in reached.values()):
+        raise UserError(
+            f"{bench / 'maze_success.json'} predates the env steps each seed reached; run "
+            "scripts/aggregate.py again."
+        )
     if success is None:
         lines.append(
             "No benchmark grid has been aggregated yet (`scripts/benchmark.py`, then `scripts/aggregate.py`)."
@@ -263,10 +354,13 @@ def render(bench: Path) -> str:
                 "`benchmarks/maze_success.json`; curves: `benchmarks/maze_sample_efficiency.png`)."
             ),
             "",
-            *success_table(success),
+            *success_table(success, grid),
             "",
             *protocol_lines(success),
         ]
+        remaining = remaining_table(success, grid)
+        if remaining:
+            lines += ["", *remaining]
     speed = speed_lines(bench)
     if speed:
         lines += ["", "### Speed and cost", "", *speed]

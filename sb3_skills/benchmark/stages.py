@@ -72,8 +72,8 @@ def _budget(value: Any, where: str) -> int:
     return number
 
 
-def read_grid_file(path: Path, base: GridConfig) -> list[GridConfig]:
-    """The stages of the grid file ``path``, each ``base`` with the stage's algos, seeds and budget."""
+def _read_stages(path: Path) -> list[dict[str, Any]]:
+    """The checked stages of the grid file ``path``: algos, seeds and n_timesteps each."""
     if not path.is_file():
         raise UserError(f"The grid file {path} does not exist.")
     try:
@@ -83,21 +83,32 @@ def read_grid_file(path: Path, base: GridConfig) -> list[GridConfig]:
         raise UserError(f"The grid file {path} is not valid YAML ({reason}).") from None
     if not isinstance(entries, list) or not entries:
         raise UserError(f"The grid file {path} must be a YAML list of stages (algos, seeds, n_timesteps).")
-    stages = [
-        dataclasses.replace(base, **_stage(entry, number, path))
-        for number, entry in enumerate(entries, start=1)
-    ]
+    stages = [_stage(entry, number, path) for number, entry in enumerate(entries, start=1)]
     budgets: dict[tuple[str, int], int] = {}
     for number, stage in enumerate(stages, start=1):
-        for key in ((algo, seed) for algo in stage.algos for seed in stage.seeds):
-            assert stage.n_timesteps is not None
-            if budgets.get(key, 0) > stage.n_timesteps:
+        for key in ((algo, seed) for algo in stage["algos"] for seed in stage["seeds"]):
+            if budgets.get(key, 0) > stage["n_timesteps"]:
                 raise UserError(
-                    f"Stage {number} of {path} runs {key[0]} seed {key[1]} to {stage.n_timesteps} env steps, "
-                    f"less than an earlier stage's {budgets[key]}: a stage can only extend a run."
+                    f"Stage {number} of {path} runs {key[0]} seed {key[1]} to {stage['n_timesteps']} env "
+                    f"steps, less than an earlier stage's {budgets[key]}: a stage can only extend a run."
                 )
-            budgets[key] = stage.n_timesteps
+            budgets[key] = stage["n_timesteps"]
     return stages
+
+
+def read_grid_file(path: Path, base: GridConfig) -> list[GridConfig]:
+    """The stages of the grid file ``path``, each ``base`` with the stage's algos, seeds and budget."""
+    return [dataclasses.replace(base, **stage) for stage in _read_stages(path)]
+
+
+def grid_budgets(path: Path) -> dict[str, dict[int, int]]:
+    """The env steps each run of the grid file ``path`` ends at, its last stage's: ``{algo: {seed: steps}}``,
+    the algorithms in the order the file first names them."""
+    budgets: dict[str, dict[int, int]] = {}
+    for stage in _read_stages(path):
+        for algo in stage["algos"]:
+            budgets.setdefault(algo, {}).update(dict.fromkeys(stage["seeds"], stage["n_timesteps"]))
+    return budgets
 
 
 def waves(stages: Sequence[GridConfig]) -> list[list[GridConfig]]:
