@@ -14,7 +14,7 @@ import yaml
 
 from sb3_skills.benchmark.aggregate import RESERVED_KEYS
 from sb3_skills.envs.picture import draw_task, new_figure
-from sb3_skills.experiment.algos import ALGOS, AlgoSpec, get_algo, paper_value
+from sb3_skills.experiment.algos import ALGOS, AlgoSpec, get_algo, label_of, paper_value
 from sb3_skills.experiment.callbacks import RESUME_FILE
 from sb3_skills.experiment.envs import load_algo_skills
 from sb3_skills.experiment.evaluate import rollout_episodes
@@ -50,8 +50,7 @@ def plot_sample_efficiency(curves: dict[str, Any], out: Path) -> None:
             counts = of["n_seeds"]
             n = f"{min(counts)}-{max(counts)}" if len(set(counts)) > 1 else counts[0]
             marker = "." if len(steps) < 30 else None  # few points: show where they are
-            name = ALGOS[algo].label if algo in ALGOS else algo
-            label = f"{name}, {protocol} ({n} {'seed' if n == 1 else 'seeds'})"
+            label = f"{label_of(algo)}, {protocol} ({n} {'seed' if n == 1 else 'seeds'})"
             ax.plot(steps, of["iqm"], color=color, linestyle=line, marker=marker, label=label)
             ax.fill_between(steps, of["ci_low"], of["ci_high"], color=color, alpha=alpha, linewidth=0)
         for budget, text in (ALGOS[algo].paper if algo in ALGOS else {}).items():
@@ -112,8 +111,7 @@ def plot_intervals(success: dict[str, Any], out: Path) -> None:
         ax.grid(axis="x", alpha=0.3)
         for side in ("top", "right"):
             ax.spines[side].set_visible(False)
-    labels = [ALGOS[algo].label if algo in ALGOS else algo for algo in reversed(algos)]
-    axes[0][0].set_yticks(range(len(algos)), labels)
+    axes[0][0].set_yticks(range(len(algos)), [label_of(algo) for algo in reversed(algos)])
     fig.supxlabel("IQM of the eval success rate over seeds, 95% stratified-bootstrap interval", fontsize=9)
     fig.tight_layout()
     fig.savefig(out, dpi=120)

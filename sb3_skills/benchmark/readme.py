@@ -94,9 +94,10 @@ def success_table(success: dict[str, Any], grid: dict[str, dict[int, int]] | Non
             beyond = next((i for i, b in enumerate(budgets) if max(runs) < int(b) - BUDGET_SLACK), None)
             if beyond is not None:
                 cells[beyond] += f"; {len(runs)} seed{'s' if len(runs) != 1 else ''} reached {_reach(runs)}"
+        rate = _env_steps_per_s(success, algo)
         for i, budget in enumerate(budgets):
-            hours = _hours_a_seed(success, algo, int(budget))
-            if _seeds_to_run(success, grid or {}, algo, int(budget)) and hours and hours > STINT_HOURS:
+            to_run = _seeds_to_run(success, grid or {}, algo, int(budget))
+            if to_run and rate and int(budget) / rate / 3600 > STINT_HOURS:
                 cells[i] += f"; {LONGER_LIVED}"
         lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
     return lines
@@ -114,12 +115,10 @@ def _seeds_to_run(
     ]
 
 
-def _hours_a_seed(success: dict[str, Any], algo: str, budget: int) -> float | None:
-    """The hours of a core a run of ``algo`` takes from the start to ``budget`` env steps, at the rate its
-    recorded runs went; None where it has none."""
+def _env_steps_per_s(success: dict[str, Any], algo: str) -> float | None:
+    """The median rate of ``algo``'s recorded runs, from their start to as far as they got; None without."""
     wall_clock = success.get("protocol", {}).get("wall_clock_per_run", {}).get(algo, {})
-    rate = wall_clock.get("median_env_steps_per_s")
-    return budget / rate / 3600 if rate else None
+    return wall_clock.get("median_env_steps_per_s")
 
 
 def _reached_by_seed(reached: dict[str, int], seeds: list[int]) -> str:
@@ -150,11 +149,11 @@ def remaining_table(success: dict[str, Any], grid: dict[str, dict[int, int]]) ->
             f"seed{'s' if len(s) > 1 else ''} {_seeds(s)} to {_steps(b)}" for b, s in by_budget.items()
         )
         target = max(targets[s] for s in to_run)
-        hours = _hours_a_seed(success, algo, target)
-        if hours is None:
+        rate = _env_steps_per_s(success, algo)
+        if rate is None:
             cost, fits = "not timed yet: no runs", "-"
         else:
-            rate = protocol["wall_clock_per_run"][algo]["median_env_steps_per_s"]
+            hours = target / rate / 3600  # a run whose folder is gone starts again
             cost = f"about {hours:.1f} h to {_steps(target)} ({rate:g} env steps/s)"
             fits = "yes" if hours <= STINT_HOURS else f"no: {LONGER_LIVED}, or a GPU"
         lines.append(

@@ -187,6 +187,11 @@ def get_algo(name: str) -> AlgoSpec:
         raise UserError(f"Unknown algorithm {name!r}; choose one of {', '.join(sorted(ALGOS))}.") from None
 
 
+def label_of(name: str) -> str:
+    """The words tables and plots name ``name`` by; a name outside the registry stands for itself."""
+    return ALGOS[name].label if name in ALGOS else name
+
+
 def paper_value(text: str) -> float:
     """The number of a paper entry: ``"~0.05"`` -> 0.05, ``"0.55-0.6"`` -> 0.575."""
     low, _, high = text.lstrip("~").partition("-")
