@@ -7,7 +7,8 @@ sb3_skills.benchmark.records): each run folder's record is written there first, 
 one where the run got at least as far, so a grid run in parts, on machines whose run folders are gone,
 aggregates over all of its runs, and the records alone reproduce the JSON (--log-folder with no runs).
 
-benchmarks/maze_success.json: for each algorithm and budget (env steps, "500000" ... "2000000"): ``iqm``,
+benchmarks/maze_success.json: for each algorithm and budget (env steps: "500000" ... "2000000" and every
+budget benchmarks/comparison.yml runs an algorithm to, such as TD-MPC's "200000"): ``iqm``,
 ``ci_low``, ``ci_high``, ``n_seeds`` (and ``seeds``) of the deterministic evaluations, and the same of the
 training episodes (the SkiMo paper's protocol, for the runs recorded with them) under ``training_episodes``;
 ``p_improvement_skimo_vs_spirl`` (``value``, its interval, the ``budget``: the largest where both have runs)
@@ -29,16 +30,19 @@ from typing import Any
 
 from sb3_skills.benchmark.aggregate import (
     BOOTSTRAP_SEED,
-    BUDGETS,
     IMPROVEMENT_PAIRS,
     RESERVED_KEYS,
     aggregate_grid,
     p_improvement_key,
+    table_budgets,
 )
 from sb3_skills.benchmark.records import RECORDS_FOLDER
+from sb3_skills.benchmark.stages import grid_budgets
 from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.experiment.cli import run_main
 from sb3_skills.experiment.envs import add_env_arguments
+
+COMPARISON = Path("benchmarks/comparison.yml")  # the README's grid: its algorithms' own budgets get columns
 
 
 def _summary(budget: str, cell: dict[str, Any]) -> str:
@@ -57,8 +61,9 @@ def main() -> None:
     add_env_arguments(parser)
     parser.add_argument("--algos", nargs="+", default=None, help="(default: every algorithm with runs)")
     parser.add_argument(
-        "--budgets", nargs="+", type=int, default=list(BUDGETS), help="env steps (default: 0.5M 1M 1.5M 2M)"
-    )
+        "--budgets", nargs="+", type=int, default=None,
+        help=f"env steps (default: 0.5M 1M 1.5M 2M and every budget {COMPARISON} runs an algorithm to)",
+    )  # fmt: skip
     parser.add_argument(
         "--reps", type=int, default=10_000, help="bootstrap resamples per interval (default: 10000)"
     )
@@ -76,6 +81,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/maze_success.json"))
     parser.add_argument("--curves-out", type=Path, default=Path("benchmarks/maze_curves.json"))
     args = parser.parse_args()
+    if args.budgets is None:
+        args.budgets = table_budgets(grid_budgets(COMPARISON) if COMPARISON.is_file() else {})
     success, curves, notes = aggregate_grid(
         args.log_folder, args.env, args.algos, args.budgets, args.reps, args.curve_reps, args.seed,
         records=None if args.records == "none" else Path(args.records),

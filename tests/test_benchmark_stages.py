@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from sb3_skills.benchmark.aggregate import table_budgets
 from sb3_skills.benchmark.ray_grid import Grid, RayConfig
 from sb3_skills.benchmark.stages import grid_budgets, read_grid_file, waves
 from sb3_skills.common.errors import UserError
@@ -105,6 +106,15 @@ def test_the_budget_each_run_of_a_grid_file_ends_at(tmp_path):
     assert shipped["tdmpc"] == dict.fromkeys(range(3), 200_000)
     with pytest.raises(UserError, match="does not exist"):
         grid_budgets(tmp_path / "missing.yml")
+
+
+def test_the_table_has_a_column_for_each_budget_the_grid_runs_an_algorithm_to():
+    """TD-MPC's 0.2M, below the comparison's budgets, gets a column of its own beside the usual ones."""
+    assert table_budgets({}) == [500_000, 1_000_000, 1_500_000, 2_000_000]
+    assert table_budgets({"tdmpc": {0: 200_000}, "skimo": {0: 1_000_000, 1: 1_500_000}}) == [
+        200_000, 500_000, 1_000_000, 1_500_000, 2_000_000
+    ]  # fmt: skip
+    assert table_budgets(grid_budgets(COMPARISON))[0] == 200_000
 
 
 def test_a_wave_queues_its_stages_runs_in_the_files_order(tmp_path):

@@ -16,7 +16,7 @@ never reach the budget does not count for it.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,6 +52,12 @@ IMPROVEMENT_PAIRS = (
     ("skimo_log_pi", "skimo"),
     ("skimo_long", "skimo_log_pi"),
 )
+
+
+def table_budgets(grid: Mapping[str, Mapping[int, int]]) -> list[int]:
+    """:data:`BUDGETS` and every budget a run of ``grid`` (:func:`~sb3_skills.benchmark.stages.grid_budgets`)
+    ends at, so that an algorithm the grid runs to a budget of its own (TD-MPC's 0.2M) has a column."""
+    return sorted(set(BUDGETS).union(*(by_seed.values() for by_seed in grid.values())))
 
 
 def p_improvement_key(x: str, y: str, training_episodes: bool = False) -> str:
