@@ -606,7 +606,12 @@ def test_the_aggregate_pictures_are_drawn_from_the_json(tmp_path):
     # at 500k the episodes that ended at 450k and 500k, "10"; at 1M "10" too: the dashed curve
     assert curves["skimo"]["training_episodes"]["iqm"] == pytest.approx([0.5, 0.5])
     assert curves["sac"]["training_episodes"]["env_steps"] == []
-    plot_sample_efficiency(curves, tmp_path / "curves.png")
+    for seed in range(2):  # SkiMo with its authors' settings shares SkiMo's paper values
+        write_run(tmp_path / "grid", "skimo_authors", seed, [500_000], [0.0])
+    _, curves, _ = aggregate_grid(tmp_path / "grid", budgets=[500_000], reps=200, curve_reps=200)
+    figure = plot_sample_efficiency(curves, tmp_path / "curves.png")
+    crosses = [line.get_xydata().tolist() for line in figure.axes[0].lines if line.get_marker() == "x"]
+    assert crosses == [[[1.0, 0.57]], [[1.5, 0.96]], []]  # each drawn once, then the legend's marker
     plot_intervals(success, tmp_path / "intervals.png")
     for name in ("curves.png", "intervals.png"):
         assert (tmp_path / name).read_bytes().startswith(b"\x89PNG")

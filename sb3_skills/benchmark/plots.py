@@ -11,6 +11,7 @@ import matplotlib
 import numpy as np
 import torch as th
 import yaml
+from matplotlib.figure import Figure
 
 from sb3_skills.benchmark.aggregate import RESERVED_KEYS
 from sb3_skills.envs.picture import draw_task, new_figure
@@ -31,11 +32,13 @@ def skip(what: str, why: str) -> None:
 # --- aggregate plots ----------------------------------------------------------------------------------
 
 
-def plot_sample_efficiency(curves: dict[str, Any], out: Path) -> None:
+def plot_sample_efficiency(curves: dict[str, Any], out: Path) -> Figure:
     """IQM with 95% bands against env steps, of the evaluations and (dashed) of the training episodes where
-    recorded; the paper's values, of training episodes, as crosses in the algorithm's colour."""
+    recorded; the paper's values, of training episodes, as crosses in the colour of the first algorithm that
+    has them. Returns the figure it wrote to ``out``."""
     fig = new_figure(figsize=(11.5, 4.5))  # the legend, in the README's words, beside the axes
     ax = fig.subplots()
+    crosses: set[tuple[int, str]] = set()  # SkiMo's and its authors' settings' are one paper's: drawn once
     for algo, curve in curves.items():
         if not curve["env_steps"]:
             continue
@@ -54,7 +57,8 @@ def plot_sample_efficiency(curves: dict[str, Any], out: Path) -> None:
             ax.plot(steps, of["iqm"], color=color, linestyle=line, marker=marker, label=label)
             ax.fill_between(steps, of["ci_low"], of["ci_high"], color=color, alpha=alpha, linewidth=0)
         for budget, text in (ALGOS[algo].paper if algo in ALGOS else {}).items():
-            if not text.startswith("~"):  # "about 0" curves would only clutter the axis
+            if not text.startswith("~") and (budget, text) not in crosses:  # "about 0" would clutter the axis
+                crosses.add((budget, text))
                 ax.plot(
                     budget / 1e6, paper_value(text), marker="x", color=color, markersize=8, linestyle="none"
                 )
@@ -65,6 +69,7 @@ def plot_sample_efficiency(curves: dict[str, Any], out: Path) -> None:
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
+    return fig
 
 
 def budgets_with_runs(success: dict[str, Any]) -> list[str]:
