@@ -20,8 +20,10 @@ Each run's record (its evaluations and configuration, a small JSON) goes to --re
 it ends, and a run with no folder here whose record reaches the budget is skipped: commit the records, and
 a grid continued on another machine or in a fresh clone runs only what is missing.
 The grid prints a line for each run as it reports (its env steps and last evaluation) and a summary at the
-end. Ctrl-C or SIGTERM stops the runs, each at its last checkpoint; a run whose Ray worker died is said so
-at the end, and the next call resumes it. Exits non-zero when a run failed or was lost; the others run on.
+end. Ctrl-C or SIGTERM stops the runs, each at its last checkpoint, and so does the grid itself after
+--stop-after hours (on a machine that ends its processes after a while, stop the grid before it does, and
+leave time for scripts/aggregate.py); a run whose Ray worker died is said so at the end, and the next call
+resumes it. Exits non-zero when a run failed or was lost; the others run on.
 Then: scripts/aggregate.py, scripts/plot.py and scripts/readme_results.py.
 """
 
@@ -31,6 +33,7 @@ import argparse
 import math
 import os
 import sys
+import time
 from pathlib import Path
 
 from sb3_skills.benchmark.grid import (
@@ -122,6 +125,11 @@ def parser() -> argparse.ArgumentParser:
         f"part of the benchmark; default: {RECORDS_FOLDER})",
     )  # fmt: skip
     p.add_argument(
+        "--stop-after", type=float, default=None, metavar="HOURS",
+        help="stop the runs at their last checkpoints (as Ctrl-C does) this many hours after the grid "
+        "starts; the same command resumes them (default: run until done)",
+    )  # fmt: skip
+    p.add_argument(
         "--dry-run", action="store_true", help="list what would run, and the commands; run nothing"
     )
     return p
@@ -133,6 +141,9 @@ def by_run(jobs: list[Job]) -> dict[tuple[str, int], Job]:
 
 def main() -> None:
     args = parser().parse_args()
+    deadline = None if args.stop_after is None else time.monotonic() + args.stop_after * 3600
+    if args.stop_after is not None and args.stop_after <= 0:
+        raise UserError(f"--stop-after must be a positive number of hours, got {args.stop_after:g}.")
     check_env_id(args.env, args.gym_packages)
     if args.grid is not None:
         flags = {"--algos": args.algos, "--seeds": args.seeds, "-n": args.n_timesteps}
@@ -185,7 +196,7 @@ def main() -> None:
     for wave in grid_waves:
         grid = None
         try:
-            grid = Grid(config, ray_config, stages=wave)
+            grid = Grid(config, ray_config, stages=wave, deadline=deadline)
             ran = grid.run()
         except KeyboardInterrupt:
             stopped = {**jobs, **by_run(grid.plan if grid is not None else [])}

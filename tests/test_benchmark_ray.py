@@ -9,6 +9,7 @@ import os
 import runpy
 import signal
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -120,3 +121,34 @@ def test_an_interrupted_grid_on_a_cluster_resumes_to_the_records_of_an_uninterru
     assert (logs / "sac" / "seed_0.log").read_text().count("\n=== ") == 2
     resumed = without_provenance(record_path(records, "sac", SHORT_MAZE, 0))
     assert resumed == without_provenance(record_path(reference, "sac", SHORT_MAZE, 0))
+
+
+def test_a_grid_stops_its_runs_at_their_checkpoints_when_its_time_is_up(tmp_path, monkeypatch):
+    """--stop-after: the grid interrupts itself as SIGTERM does. Its hours are brought forward to the run's
+    first checkpoint, which the waiting grid must notice without a message from the run."""
+    logs, records = tmp_path / "logs", tmp_path / "runs"
+    argv = [*TINY, "--seeds", "1", "--num-cpus", "1", "-f", str(logs), "--records", str(records)]
+    report = Grid._report
+
+    def report_then_time_is_up(grid: Grid, job) -> None:
+        report(grid, job)
+        run = grid._run_of(job)
+        if run is not None and run.status == "checkpoint":
+            grid.deadline = time.monotonic()
+
+    monkeypatch.setattr(Grid, "_report", report_then_time_is_up)
+    code, out, err = benchmark([*argv, "--stop-after", "1"], monkeypatch)
+    assert code == 130, out + err
+    assert "deadline: the time given by --stop-after is up" in out
+    assert "interrupted: stopping 1 running runs" in out
+    assert "0/1 runs done, 0 failed, 0 lost, 1 interrupted" in err
+    folder = logs / "sac" / f"{RUN}_1"
+    assert (folder / "resume.yml").is_file(), out
+    assert not (folder / f"{RUN}.zip").exists(), "the run finished first"
+    assert read_record(record_path(records, "sac", SHORT_MAZE, 0))["finished"] is False
+
+
+def test_stop_after_must_be_a_positive_number_of_hours(tmp_path, monkeypatch):
+    code, out, err = benchmark([*TINY, "-f", str(tmp_path), "--stop-after", "0"], monkeypatch)
+    assert code != 0 and "--stop-after must be a positive number of hours, got 0." in out + err
+    assert not tmp_path.joinpath("sac").exists()

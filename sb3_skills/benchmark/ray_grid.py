@@ -17,12 +17,12 @@ needs, wherever the run was in an update; and a crash of a run is its exit code,
 task reads the run's output and sends a report at each evaluation and checkpoint, at which the grid prints
 a line (when the run got further) and writes the run's record.
 
-**Interrupting the grid** (Ctrl-C, SIGTERM) cancels the tasks; each sends its run SIGTERM, and the run
-keeps its last checkpoint. The runs on the grid's own host are sent SIGTERM directly as well, as a cancel
-does not always reach a task that waits on its run's output. A run whose worker dies (a lost node, a killed
-worker: the kernel then ends its train.py too) is reported as ``lost`` in one sentence at the end; Ray does
-not retry it, as a retry of a new run would start a second run folder, and the next call resumes it from its
-checkpoint.
+**Interrupting the grid** (Ctrl-C, SIGTERM, or its ``deadline``: ``--stop-after``) cancels the tasks; each
+sends its run SIGTERM, and the run keeps its last checkpoint. The runs on the grid's own host are sent SIGTERM
+directly as well, as a cancel does not always reach a task that waits on its run's output. A run whose worker
+dies (a lost node, a killed worker: the kernel then ends its train.py too) is reported as ``lost`` in one
+sentence at the end; Ray does not retry it, as a retry of a new run would start a second run folder, and the
+next call resumes it from its checkpoint.
 
 **On a cluster**, every node must see the grid's working directory at the same path, with the checkout,
 its virtual environment and the log folder: a shared filesystem (NFS, say), from which the grid is
@@ -177,6 +177,9 @@ class Grid:
     :param out: where progress goes (default: stdout)
     :param stages: grids on ``config``'s log folder and records whose runs are all different (a wave of
         :mod:`sb3_skills.benchmark.stages`), planned and queued in this order instead of ``config``'s
+    :param deadline: a :func:`time.monotonic` time at which the grid interrupts itself as Ctrl-C does, so
+        that a machine that ends its processes after a while (a session, a job's time limit) ends the runs
+        at their checkpoints with their records written, at a time of the user's choosing (None: never)
     """
 
     def __init__(
@@ -185,8 +188,10 @@ class Grid:
         ray_config: RayConfig | None = None,
         out: IO[str] | None = None,
         stages: Sequence[GridConfig] | None = None,
+        deadline: float | None = None,
     ) -> None:
         self.config = config
+        self.deadline = deadline
         self.ray_config = ray_config or RayConfig()
         self.out = out or sys.stdout
         self.plan = [job for stage in stages or [config] for job in plan_grid(stage)]
@@ -228,6 +233,10 @@ class Grid:
         )
         if not to_run:
             return self.plan
+        if self._past_deadline():
+            for job in to_run:
+                job.result = "interrupted"
+            raise KeyboardInterrupt
         previous = signal.getsignal(signal.SIGTERM)
         try:
             with grid_lock(self.config.log_folder), ray_session(self.ray_config):
@@ -253,13 +262,22 @@ class Grid:
             running[task.remote(job.command, os.getcwd(), log_path, (EVALUATION_LINE, CHECKPOINT_LINE))] = job
         try:
             while running:
-                ready, _ = ray.wait(list(running), num_returns=1)  # Ctrl-C and SIGTERM end the wait
+                if self._past_deadline():
+                    raise KeyboardInterrupt
+                timeout = None if self.deadline is None else max(0.0, self.deadline - time.monotonic())
+                ready, _ = ray.wait(list(running), num_returns=1, timeout=timeout)  # Ctrl-C, SIGTERM too
                 for gen in ready:
                     if not self._take_message(running[gen], gen):
                         del running[gen]
         except KeyboardInterrupt:
             self._interrupt(running)
             raise
+
+    def _past_deadline(self) -> bool:
+        if self.deadline is None or time.monotonic() < self.deadline:
+            return False
+        self.say("deadline: the time given by --stop-after is up")
+        return True
 
     def _take_message(self, job: Job, gen: Any) -> bool:
         """Acts on the next message of a job's task; False once the task has ended."""
