@@ -51,9 +51,10 @@ def without_provenance(path: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, int, str]:
+def uninterrupted(tmp_path_factory: pytest.TempPathFactory, ray_head: str) -> tuple[Path, Path, int, str]:
     """Two seeds of the tiny grid on a local Ray instance of two CPUs: the log folder, the records, the exit
-    code and the output."""
+    code and the output. After ``ray_head``, as Ray keeps the first authentication token a process loads: so
+    that it is the test session's (conftest), whichever test of this module runs first."""
     root = tmp_path_factory.mktemp("uninterrupted")
     logs, records = root / "logs", root / "runs"
     argv = [*TINY, "--seeds", "2", "--num-cpus", "2", "-f", str(logs), "--records", str(records)]

@@ -177,9 +177,7 @@ class Grid:
     :param out: where progress goes (default: stdout)
     :param stages: grids on ``config``'s log folder and records whose runs are all different (a wave of
         :mod:`sb3_skills.benchmark.stages`), planned and queued in this order instead of ``config``'s
-    :param deadline: a :func:`time.monotonic` time at which the grid interrupts itself as Ctrl-C does, so
-        that a machine that ends its processes after a while (a session, a job's time limit) ends the runs
-        at their checkpoints with their records written, at a time of the user's choosing (None: never)
+    :param deadline: a :func:`time.monotonic` time to interrupt itself at, as Ctrl-C does (None: never)
     """
 
     def __init__(
@@ -233,10 +231,7 @@ class Grid:
         )
         if not to_run:
             return self.plan
-        if self._past_deadline():
-            for job in to_run:
-                job.result = "interrupted"
-            raise KeyboardInterrupt
+        self._time_left()  # a later wave of a grid whose time is up starts nothing
         previous = signal.getsignal(signal.SIGTERM)
         try:
             with grid_lock(self.config.log_folder), ray_session(self.ray_config):
@@ -262,10 +257,8 @@ class Grid:
             running[task.remote(job.command, os.getcwd(), log_path, (EVALUATION_LINE, CHECKPOINT_LINE))] = job
         try:
             while running:
-                if self._past_deadline():
-                    raise KeyboardInterrupt
-                timeout = None if self.deadline is None else max(0.0, self.deadline - time.monotonic())
-                ready, _ = ray.wait(list(running), num_returns=1, timeout=timeout)  # Ctrl-C, SIGTERM too
+                # Ctrl-C and SIGTERM end the wait, and so does the deadline
+                ready, _ = ray.wait(list(running), num_returns=1, timeout=self._time_left())
                 for gen in ready:
                     if not self._take_message(running[gen], gen):
                         del running[gen]
@@ -273,11 +266,14 @@ class Grid:
             self._interrupt(running)
             raise
 
-    def _past_deadline(self) -> bool:
-        if self.deadline is None or time.monotonic() < self.deadline:
-            return False
-        self.say("deadline: the time given by --stop-after is up")
-        return True
+    def _time_left(self) -> float | None:
+        """Seconds to the deadline (None: there is none); KeyboardInterrupt, as Ctrl-C, once it has passed."""
+        if self.deadline is None:
+            return None
+        if time.monotonic() >= self.deadline:
+            self.say("deadline: the time given by --stop-after is up")
+            raise KeyboardInterrupt
+        return self.deadline - time.monotonic()
 
     def _take_message(self, job: Job, gen: Any) -> bool:
         """Acts on the next message of a job's task; False once the task has ended."""
