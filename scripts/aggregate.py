@@ -36,13 +36,14 @@ from sb3_skills.benchmark.aggregate import (
     p_improvement_key,
     table_budgets,
 )
+from sb3_skills.benchmark.readme import GRID_FILE
 from sb3_skills.benchmark.records import RECORDS_FOLDER
 from sb3_skills.benchmark.stages import grid_budgets
 from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.experiment.cli import run_main
 from sb3_skills.experiment.envs import add_env_arguments
 
-COMPARISON = Path("benchmarks/comparison.yml")  # the README's grid: its algorithms' own budgets get columns
+COMPARISON = Path("benchmarks") / GRID_FILE  # the README's grid: its algorithms' own budgets get columns
 
 
 def _summary(budget: str, cell: dict[str, Any]) -> str:

@@ -141,9 +141,9 @@ def by_run(jobs: list[Job]) -> dict[tuple[str, int], Job]:
 
 def main() -> None:
     args = parser().parse_args()
-    deadline = None if args.stop_after is None else time.monotonic() + args.stop_after * 3600
     if args.stop_after is not None and args.stop_after <= 0:
         raise UserError(f"--stop-after must be a positive number of hours, got {args.stop_after:g}.")
+    deadline = None if args.stop_after is None else time.monotonic() + args.stop_after * 3600
     check_env_id(args.env, args.gym_packages)
     if args.grid is not None:
         flags = {"--algos": args.algos, "--seeds": args.seeds, "-n": args.n_timesteps}
