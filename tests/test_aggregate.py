@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -14,6 +15,7 @@ from stable_baselines3.common.monitor import ResultsWriter
 from sb3_skills.benchmark import readme
 from sb3_skills.benchmark.aggregate import (
     RESERVED_KEYS,
+    RunCurve,
     aggregate,
     aggregate_grid,
     curve_estimates,
@@ -29,6 +31,7 @@ from sb3_skills.benchmark.records import (
     update_record,
     wall_clock_seconds,
 )
+from sb3_skills.benchmark.training_episodes import TrainingEpisodes
 from sb3_skills.common.errors import UserError
 from sb3_skills.common.files import atomic_write_bytes
 from sb3_skills.experiment.run_folder import ABANDONED_FILE, read_run_folder
@@ -230,6 +233,26 @@ def test_wall_clock_adds_up_the_progress_logs_of_a_resumed_run(tmp_path):
         "median_hours": 1.5, "median_env_steps": 1_000_000, "median_env_steps_per_s": 185.2, "runs": 1,
     }  # fmt: skip
     assert result["protocol"]["machine"] == "test machine"
+
+
+def test_the_rate_of_a_run_stopped_between_evaluations_counts_its_training_episodes_after_the_last():
+    """A run stopped at 190k env steps, evaluated last at 150k, went 190k env steps in its wall-clock."""
+    stopped = RunCurve(
+        algo="sac", seed=0, folder=Path("elsewhere"), env_steps=np.array([50_000, 100_000, 150_000]),
+        success_rate=np.zeros(3), eval_episodes=10, eval_freq=50_000, wall_clock_s=1000.0,
+        training=TrainingEpisodes(env_steps=np.arange(2000, 190_001, 2000), successes=np.zeros(95, bool)),
+    )  # fmt: skip
+    assert stopped.env_steps_run == 190_000
+    # evaluated as far, its last training episode ended before its last evaluation: it still counts
+    other = dataclasses.replace(
+        stopped, seed=1, training=TrainingEpisodes(np.arange(2000, 148_001, 2000), np.zeros(74, bool))
+    )
+    rate = aggregate([stopped, other], budgets=[100_000], reps=REPS)["protocol"]["wall_clock_per_run"]["sac"]
+    assert rate == {
+        "median_hours": 0.28, "median_env_steps": 170_000, "median_env_steps_per_s": 170.0, "runs": 2,
+    }  # fmt: skip
+    before_training_episodes = dataclasses.replace(stopped, training=None)  # its evaluations alone
+    assert before_training_episodes.env_steps_run == 150_000
 
 
 def test_committed_records_alone_reproduce_the_aggregate(tmp_path):
@@ -707,7 +730,7 @@ def test_the_cells_the_grid_has_still_to_fill_say_what_a_run_costs_and_whether_i
     remaining = readme.remaining_table(success, grid)
     assert remaining[0].startswith("Still to run (`benchmarks/comparison.yml`)")
     assert remaining[4:] == [
-        "| SkiMo | seeds 0-1 to 1M; seeds 2-3 to 0.5M | seeds 0-1 at 0.5M, 2 not run, 3 at 0.21M "
+        "| SkiMo | seeds 0-1 to 1M; seeds 2-3 to 0.5M | seeds 0-1 at 0.5M, seed 2 not run, seed 3 at 0.21M "
         f"| about 3.2 h to 1M (87 env steps/s) | no: {readme.LONGER_LIVED}, or a GPU |",
         "| SAC (flat) | seed 0 to 0.5M | seed 0 not run | not timed yet: no runs | - |",
     ]  # SPiRL has nothing left to run: no row

@@ -87,6 +87,12 @@ class RunCurve:
     machine: str | None = None
     training: TrainingEpisodes | None = None
 
+    @property
+    def env_steps_run(self) -> int:
+        """How far the run went: its last evaluation, or its last training episode's end if later."""
+        trained = self.training.env_steps if self.training is not None else self.env_steps
+        return int(max(self.env_steps.max(initial=0), trained.max(initial=0)))
+
 
 def curve_of_record(record: dict[str, Any], where: Path) -> RunCurve:
     """The curve of a run record (:mod:`sb3_skills.benchmark.records`)."""
@@ -301,12 +307,14 @@ def protocol(
     wall_clock: dict[str, Any] = {}
     for algo, runs in by_algo.items():
         timed = [
-            (c.wall_clock_s, int(c.env_steps.max())) for c in runs if c.wall_clock_s and len(c.env_steps)
+            (c.wall_clock_s, int(c.env_steps.max()), c.env_steps_run)
+            for c in runs
+            if c.wall_clock_s and len(c.env_steps)
         ]
-        # only the runs that went furthest: a run just started (warm-up, no planning yet) is no measure of
-        # what a run costs, and would pull the median of a grid in progress
-        furthest = max((s for _, s in timed), default=0)
-        timed = [(t, s) for t, s in timed if s >= furthest - BUDGET_SLACK]
+        # only the runs evaluated furthest (one just started, in its warm-up, is no measure of what a run
+        # costs), each timed by how far it ran
+        furthest = max((evaluated for _, evaluated, _ in timed), default=0)
+        timed = [(t, ran) for t, evaluated, ran in timed if evaluated >= furthest - BUDGET_SLACK]
         if timed:
             seconds = np.array([t for t, _ in timed])
             steps = np.array([s for _, s in timed])

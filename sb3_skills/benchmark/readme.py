@@ -122,14 +122,12 @@ def _env_steps_per_s(success: dict[str, Any], algo: str) -> float | None:
 
 
 def _reached_by_seed(reached: dict[str, int], seeds: list[int]) -> str:
-    """``seeds 0-2 at 0.5M, 3-4 not run``: how far each run of ``seeds`` got."""
+    """``seeds 0-2 at 0.5M, seed 3 not run``: how far each run of ``seeds`` got."""
     groups: dict[str, list[int]] = {}
     for seed in seeds:
         steps = reached.get(str(seed))
         groups.setdefault(f"at {_steps(round(steps, -4))}" if steps else "not run", []).append(seed)
-    return f"seed{'s' if len(seeds) > 1 else ''} " + ", ".join(
-        f"{_seeds(s)} {at}" for at, s in groups.items()
-    )
+    return ", ".join(f"seed{'s' if len(s) > 1 else ''} {_seeds(s)} {at}" for at, s in groups.items())
 
 
 def remaining_table(success: dict[str, Any], grid: dict[str, dict[int, int]]) -> list[str]:
