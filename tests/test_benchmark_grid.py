@@ -236,6 +236,18 @@ def test_one_grid_at_a_time_per_folder(tmp_path):
         Grid(grid_config(logs, seeds=(0,)), unreachable, out=io.StringIO()).run()
 
 
+def test_a_grid_whose_time_is_up_before_it_starts_marks_its_runs_interrupted_and_starts_nothing(tmp_path):
+    """A later wave of --stop-after's grid: no lock taken, no Ray asked (the address is unreachable)."""
+    logs = tmp_path / "logs"
+    config = grid_config(logs, seeds=(0, 1))
+    grid = Grid(config, RayConfig(address="127.0.0.1:1"), out=io.StringIO(), deadline=time.monotonic())
+    with pytest.raises(KeyboardInterrupt):
+        grid.run()
+    assert [job.result for job in grid.plan] == ["interrupted", "interrupted"]
+    assert summary(grid.plan)[0][0] == "0/2 runs done, 0 failed, 0 lost, 2 interrupted"
+    assert not logs.exists()
+
+
 def test_the_grid_leaves_alone_the_run_folders_being_written(tmp_path):
     logs, records = tmp_path / "logs", tmp_path / "runs"
     checkpoint = make_run(logs, "sac", 0, "checkpoint")

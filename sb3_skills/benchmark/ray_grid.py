@@ -125,13 +125,13 @@ def ray_session(config: RayConfig) -> Iterator[None]:
         raise UserError(f"The grid runs on Ray, which is not installed: {INSTALL}.")
     if config.address is not None:
         check_address(config.address)
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    if config.address is None:
+    else:
         # Ray starts its workers at niceness 15, and a run inherits it from its worker: on a machine with
         # other work the runs then got a third of what a train.py started by hand gets (measured: 31 % of a
         # core each beside one process at niceness 0). A local instance's runs get the user's priority; a
         # cluster's workers have whatever its nodes were started with (docs/grid_on_ray.md).
         os.environ.setdefault("RAY_worker_niceness", "0")
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
     ray.init(
         address=config.address or "local",  # "local": a new instance, never one found on this machine
         num_cpus=config.num_cpus,
@@ -204,11 +204,8 @@ class Grid:
 
     def counts(self) -> str:
         results = [job.result for job in self.plan]
-        return ", ".join(
-            f"{results.count(r)} {r}"
-            for r in ("done", "running", "pending", "failed", "lost")
-            if r in results
-        )
+        present = [r for r in ("done", "running", "pending", "failed", "lost") if r in results]
+        return ", ".join(f"{results.count(r)} {r}" for r in present)
 
     def run(self) -> list[Job]:
         """Runs every job that needs running; returns the jobs (``result`` says how each went).
@@ -231,14 +228,18 @@ class Grid:
         )
         if not to_run:
             return self.plan
-        self._time_left()  # a later wave of a grid whose time is up starts nothing
         previous = signal.getsignal(signal.SIGTERM)
         try:
+            self._time_left()  # a later wave of a grid whose time is up starts nothing
             with grid_lock(self.config.log_folder), ray_session(self.ray_config):
                 check_resources(self.ray_config)
                 record_invocation(self.config.log_folder, getattr(sys, "orig_argv", sys.argv))
                 signal.signal(signal.SIGTERM, _raise_interrupt)  # after ray.init, which sets its own
                 self._run_tasks(to_run)
+        except KeyboardInterrupt:  # the runs it had not started are interrupted too
+            for job in (job for job in to_run if job.result == "pending"):
+                job.result = "interrupted"
+            raise
         finally:
             signal.signal(signal.SIGTERM, previous)
         return self.plan
@@ -289,8 +290,7 @@ class Grid:
             self._lost(job, _reason(err))
             return False
         if kind == "start":
-            job.result, job.started = "running", time.monotonic()
-            host = content[0]
+            job.result, job.started, host = "running", time.monotonic(), content[0]
             self._processes[job.name] = (host, int(content[1]))
             self.say(f"start    {job.name} on {host}: {job.note or 'new run'}  [{self.counts()}]")
         elif kind == "report":
