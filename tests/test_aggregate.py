@@ -430,6 +430,23 @@ def handcrafted_record(algo: str, seed: int, reached: int, training: str | None 
     return record
 
 
+def test_a_resumed_run_replaces_its_record_only_once_its_training_episodes_reach_as_far(tmp_path):
+    records = tmp_path / "runs"
+    path = record_path(records, "sac", MAZE, 0)
+    stopped = {**handcrafted_record("sac", 0, 300_000, "0" * 19), "finished": False}  # episodes to 380k
+
+    def with_last_episode_at(env_steps: int) -> dict:
+        ends = stopped["training_episodes"]["env_steps"][:-1] + [env_steps]
+        return {**stopped, "training_episodes": {"env_steps": ends, "successes": "0" * 19}}
+
+    assert update_record(records, stopped)
+    # resumed from its 360k checkpoint (past its last evaluation) and stopped again at 370k
+    assert not update_record(records, with_last_episode_at(370_000))
+    assert read_record(path) == stopped
+    assert update_record(records, with_last_episode_at(390_000))
+    assert read_record(path) == with_last_episode_at(390_000)
+
+
 def test_the_training_episodes_success_is_a_window_before_each_budget(tmp_path):
     records = tmp_path / "runs"
     update_record(records, handcrafted_record("skimo", 0, 200_000, "0001101111"))

@@ -195,7 +195,9 @@ def supersedes(record: dict[str, Any], committed: dict[str, Any], committed_path
     """Whether a run folder's ``record`` replaces the ``committed`` one of its (algo, seed): when it got
     further (:func:`progress`), or as far without losing the end of the run or the training episodes (so a
     run recorded again, or run again to the same budget and finished, adds them to a record made before they
-    were kept). Runs of other configurations are an error: their curves do not belong to one grid."""
+    were kept). A run resumed from a checkpoint before its record's last training episodes (the env steps
+    after the checkpoint are run again) replaces it only once it has run as far. Runs of other configurations
+    are an error: their curves do not belong to one grid."""
     differences = configuration_differences(record, committed)
     if differences:
         raise UserError(
@@ -206,8 +208,16 @@ def supersedes(record: dict[str, Any], committed: dict[str, Any], committed_path
     if reached != committed_reached:
         return reached > committed_reached
     loses_end = committed["finished"] and not record["finished"]
-    loses_training = "training_episodes" in committed and "training_episodes" not in record
+    loses_training = "training_episodes" in committed and (
+        "training_episodes" not in record
+        or (not record["finished"] and _last_training_episode(record) < _last_training_episode(committed))
+    )
     return not (loses_end or loses_training)
+
+
+def _last_training_episode(record: dict[str, Any]) -> int:
+    """The env step at which the record's last training episode ended (0 without any)."""
+    return max(record.get("training_episodes", {}).get("env_steps", []), default=0)
 
 
 @contextlib.contextmanager
