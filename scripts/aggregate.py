@@ -11,7 +11,8 @@ benchmarks/maze_success.json: for each algorithm and budget (env steps: "500000"
 budget benchmarks/comparison.yml runs an algorithm to, such as TD-MPC's "200000"): ``iqm``,
 ``ci_low``, ``ci_high``, ``n_seeds`` (and ``seeds``) of the deterministic evaluations, and the same of the
 training episodes (the SkiMo paper's protocol, for the runs recorded with them) under ``training_episodes``;
-``p_improvement_skimo_vs_spirl`` (``value``, its interval, the ``budget``: the largest where both have runs)
+``p_improvement_skimo_vs_spirl`` (``value``, its interval, the ``budget``: the largest where both have runs;
+the same at every budget where both have runs under ``by_budget``)
 and ``p_improvement_skimo_vs_spirl_training_episodes``, the same of SkiMo against SkiMo with its
 authors' settings (``p_improvement_skimo_vs_skimo_authors[_training_episodes]``), of ``skimo_log_pi``
 against SkiMo (``p_improvement_skimo_log_pi_vs_skimo``, ...) and of ``skimo_long`` against ``skimo_log_pi``;

@@ -148,19 +148,18 @@ def test_a_run_counts_only_at_the_budgets_it_has_reached(tmp_path):
     assert result[P_IMPROVEMENT_KEY] is None  # neither skimo nor spirl ran
 
 
-def test_probability_of_improvement_at_the_largest_budget_both_reached(tmp_path):
+def test_probability_of_improvement_at_every_budget_both_reached(tmp_path):
     for seed in range(5):
         write_run(tmp_path, "skimo", seed, [500_000, 1_000_000, 1_500_000], [0.5, 0.8, 0.9])
     for seed in range(4):
         write_run(tmp_path, "spirl", seed, [500_000, 1_000_000, 1_500_000, 2_000_000], [0.0, 0.1, 0.1, 0.2])
     result = aggregate(load_run_curves(tmp_path)[0], reps=REPS)
     p = result[P_IMPROVEMENT_KEY]
+    at_every_budget = {"value": 1.0, "ci_low": 1.0, "ci_high": 1.0, "n_seeds": {"skimo": 5, "spirl": 4}}
     assert p == {
-        "value": 1.0,
-        "ci_low": 1.0,
-        "ci_high": 1.0,
+        **at_every_budget,
         "budget": 1_500_000,
-        "n_seeds": {"skimo": 5, "spirl": 4},
+        "by_budget": dict.fromkeys(["500000", "1000000", "1500000"], at_every_budget),
     }
     assert result[P_IMPROVEMENT_TRAINING_KEY] is None  # no run has its training episodes recorded
     assert list(result) == ["skimo", "spirl", *RESERVED_KEYS]
@@ -169,13 +168,15 @@ def test_probability_of_improvement_at_the_largest_budget_both_reached(tmp_path)
     for seed in range(3):
         write_run(tmp_path, "skimo_authors", seed, [500_000, 1_000_000], [0.9, 1.0])
     result = aggregate(load_run_curves(tmp_path)[0], reps=REPS)
-    assert result[p_improvement_key("skimo", "skimo_authors")] == {
+    p = result[p_improvement_key("skimo", "skimo_authors")]
+    assert {k: v for k, v in p.items() if k != "by_budget"} == {
         "value": 0.0,
         "ci_low": 0.0,
         "ci_high": 0.0,
         "budget": 1_000_000,
         "n_seeds": {"skimo": 5, "skimo_authors": 3},
     }
+    assert p["by_budget"]["500000"]["value"] == 0.0 and list(p["by_budget"]) == ["500000", "1000000"]
     assert result[P_IMPROVEMENT_KEY]["budget"] == 1_500_000  # unchanged
     assert result["protocol"]["env_steps_reached"] == {  # by seed, as JSON keys them
         "skimo": dict.fromkeys("01234", 1_500_000),
@@ -468,9 +469,11 @@ def test_the_training_episodes_success_is_a_window_before_each_budget(tmp_path):
     # the evaluations, of every seed, as before
     assert at_200k["iqm"] == pytest.approx(0.5) and at_200k["seeds"] == [0, 1, 2]
     assert table(result, "spirl", 200_000)["training_episodes"]["iqm"] == 0.0
-    assert result[P_IMPROVEMENT_TRAINING_KEY] == {
-        "value": 1.0, "ci_low": 1.0, "ci_high": 1.0, "budget": 200_000, "n_seeds": {"skimo": 2, "spirl": 1},
+    p_training = result[P_IMPROVEMENT_TRAINING_KEY]
+    assert p_training["by_budget"]["200000"] == {
+        "value": 1.0, "ci_low": 1.0, "ci_high": 1.0, "n_seeds": {"skimo": 2, "spirl": 1},
     }  # fmt: skip
+    assert p_training["budget"] == 200_000 and p_training["by_budget"]["100000"]["n_seeds"]["skimo"] == 3
     assert result[P_IMPROVEMENT_KEY]["value"] == 0.5  # every evaluation alike: ties count half
     assert result[P_IMPROVEMENT_KEY]["n_seeds"] == {"skimo": 3, "spirl": 1}
     training = result["protocol"]["training_episodes"]
@@ -576,7 +579,24 @@ def test_the_readme_section_comes_from_the_json(tmp_path):
         "| TD-MPC (flat SkiMo, H = 1) | - (paper: ~0) | - (paper: ~0) |" in section
     )  # not run: the gap shows
     assert "| SAC (flat) | - | - |" in section  # not run and no paper value: a row all the same
-    assert "on the evaluations at 1M env steps (rliable's probability of improvement): **1.00**" in section
+    on_the_evaluations = "beats a SPiRL run on the evaluations (rliable's probability of improvement): "
+    assert (
+        f"{on_the_evaluations}at 0.5M env steps **1.00** [1.00, 1.00] (5 against 5 seeds); "
+        "at 1M env steps **1.00** [1.00, 1.00] (5 against 5 seeds)."
+    ) in section
+    # one budget with too few seeds on a side says so; a file from before by_budget shows its largest budget
+    few = json.loads(json.dumps(success))
+    few[P_IMPROVEMENT_KEY]["by_budget"]["1000000"]["n_seeds"]["skimo"] = 2
+    (bench / "maze_success.json").write_text(json.dumps(few))
+    assert (
+        "at 1M env steps **1.00** [1.00, 1.00] (2 against 5 seeds, too few to settle it)."
+        in readme.render(bench)
+    )
+    del few[P_IMPROVEMENT_KEY]["by_budget"]
+    (bench / "maze_success.json").write_text(json.dumps(few))
+    assert f"{on_the_evaluations}at 1M env steps **1.00** [1.00, 1.00] (5 against 5 seeds)." in readme.render(
+        bench
+    )
     assert (
         "on the training episodes (rliable's probability of improvement): not computed yet, as no budget has "
         "runs of both"

@@ -282,16 +282,16 @@ def aggregate(
 def _p_improvement(
     scores: dict[tuple[str, int], np.ndarray], x: str, y: str, budgets: Sequence[int], reps: int, seed: int
 ) -> dict[str, Any] | None:
-    """P(x > y) at the largest budget where both have runs; None where no budget has both."""
+    """P(x > y) at every budget where both have runs (``by_budget``), on top at the largest; None if none."""
     both = [b for b in budgets if len(scores.get((x, b), ())) and len(scores.get((y, b), ()))]
     if not both:
         return None
-    budget = max(both)
-    value, low, high = probability_of_improvement(scores[x, budget], scores[y, budget], reps, seed)
-    return {
-        "value": value, "ci_low": low, "ci_high": high, "budget": budget,
-        "n_seeds": {x: len(scores[x, budget]), y: len(scores[y, budget])},
-    }  # fmt: skip
+    by_budget = {}
+    for budget in both:
+        value, low, high = probability_of_improvement(scores[x, budget], scores[y, budget], reps, seed)
+        n_seeds = {x: len(scores[x, budget]), y: len(scores[y, budget])}
+        by_budget[str(budget)] = {"value": value, "ci_low": low, "ci_high": high, "n_seeds": n_seeds}
+    return {**by_budget[str(max(both))], "budget": max(both), "by_budget": by_budget}
 
 
 def protocol(

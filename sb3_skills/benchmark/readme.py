@@ -21,6 +21,8 @@ LABELS = {spec.name: spec.label for spec in ALGOS.values()}
 # The paper's values by budget as the JSON keys them
 PAPER = {spec.name: {str(budget): text for budget, text in spec.paper.items()} for spec in ALGOS.values()}
 RLIABLE_P = "rliable's probability of improvement"
+# With fewer seeds on either side, a probability of improvement cannot settle which is ahead; its line says so
+MIN_SEEDS_TO_COMPARE = 3
 GRID_FILE = "comparison.yml"  # in the benchmarks folder: the runs the table is to be filled with
 # The longest a process has lived on the machines the grid ran on (a session ends every process it started,
 # and no run folder has reliably survived to the next): a run that takes longer cannot finish on them.
@@ -179,7 +181,8 @@ def _reach(env_steps: list[int]) -> str:
 
 
 def _p_improvement_line(success: dict[str, Any], x: str, y: str, training_episodes: bool) -> list[str]:
-    """The sentence of P(x > y) on one protocol; none where the JSON predates the key."""
+    """The sentence of P(x > y) on one protocol at every budget both reached; none where the JSON predates
+    the key."""
     key, protocol = (
         p_improvement_key(x, y, training_episodes),
         "training episodes" if training_episodes else "evaluations",
@@ -190,11 +193,16 @@ def _p_improvement_line(success: dict[str, Any], x: str, y: str, training_episod
     p = success[key]
     if not p:
         return [f"{start} ({RLIABLE_P}): not computed yet, as no budget has runs of both."]
-    n = p.get("n_seeds", {})
-    return [
-        f"{start} at {_steps(p['budget'])} env steps ({RLIABLE_P}): **{p['value']:.2f}** "
-        f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}] ({n.get(x, '?')} against {n.get(y, '?')} seeds)."
-    ]
+    by_budget = p.get("by_budget", {str(p["budget"]): p})  # older files: the largest budget alone
+    at_budgets = []
+    for budget, at in sorted(by_budget.items(), key=lambda item: int(item[0])):
+        n = at.get("n_seeds", {})
+        seeds = f"{n.get(x, '?')} against {n.get(y, '?')} seeds"
+        if n and min(n.values()) < MIN_SEEDS_TO_COMPARE:
+            seeds += ", too few to settle it"
+        interval = f"[{at['ci_low']:.2f}, {at['ci_high']:.2f}]"
+        at_budgets.append(f"at {_steps(int(budget))} env steps **{at['value']:.2f}** {interval} ({seeds})")
+    return [f"{start} ({RLIABLE_P}): " + "; ".join(at_budgets) + "."]
 
 
 def protocol_lines(success: dict[str, Any]) -> list[str]:
