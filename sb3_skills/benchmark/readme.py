@@ -24,8 +24,9 @@ RLIABLE_P = "rliable's probability of improvement"
 # With fewer seeds on either side, a probability of improvement cannot settle which is ahead; its line says so
 MIN_SEEDS_TO_COMPARE = 3
 GRID_FILE = "comparison.yml"  # in the benchmarks folder: the runs the table is to be filled with
-# The longest a process has lived on the machines the grid ran on (a session ends every process it started,
-# and no run folder has reliably survived to the next): a run that takes longer cannot finish on them.
+# The longest a process lives on the machines the grid ran on (a session ends every process it started).
+# A longer run finishes only by resuming its checkpoints over several sessions, where the machine keeps its
+# folder.
 STINT_HOURS = 3.0
 LONGER_LIVED = "needs a longer-lived machine"
 
