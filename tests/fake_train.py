@@ -33,16 +33,19 @@ def new_folder(log_folder: Path, algo: str, env: str) -> Path:
 
 def evaluate(folder: Path, steps: list[int]) -> None:
     successes = np.array([[i < 5 for i in range(10)] for _ in steps])
-    np.savez(folder / "evaluations.npz", timesteps=np.array(steps), results=100.0 * successes,
+    # Written aside and renamed, as the real callbacks write atomically: the grid reads these as they change.
+    np.savez(folder / "evaluations.tmp.npz", timesteps=np.array(steps), results=100.0 * successes,
              ep_lengths=np.full(successes.shape, 500), successes=successes)  # fmt: skip
+    os.replace(folder / "evaluations.tmp.npz", folder / "evaluations.npz")
     print(f"{EVALUATION_LINE}{steps[-1]}, episode_reward=50.00 +/- 50.00, success rate 0.50", flush=True)
 
 
 def checkpoint(folder: Path, steps: int) -> None:
     (folder / f"rl_model_{steps}_steps.zip").write_bytes(b"")
-    (folder / "resume.yml").write_text(
+    (folder / "resume.tmp.yml").write_text(
         yaml.safe_dump({"env_steps": steps, "model": f"rl_model_{steps}_steps.zip"})
     )
+    os.replace(folder / "resume.tmp.yml", folder / "resume.yml")
     print(f"{CHECKPOINT_LINE}{folder / f'rl_model_{steps}_steps.zip'}", flush=True)
 
 

@@ -32,7 +32,12 @@ from sb3_skills.benchmark.records import read_record, record_path, update_record
 from sb3_skills.benchmark.training_episodes import record_entry
 from sb3_skills.common.errors import UserError
 from sb3_skills.experiment.callbacks import RESUME_FILE
-from sb3_skills.experiment.run_folder import lock_run_folder, new_run_folder
+from sb3_skills.experiment.run_folder import (
+    latest_env_steps,
+    lock_run_folder,
+    new_run_folder,
+    read_evaluations,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 MAZE = "sb3_skills/PointMaze40-v0"
@@ -280,6 +285,17 @@ def test_the_grid_leaves_alone_the_run_folders_being_written(tmp_path):
     with lock_run_folder(elsewhere), pytest.raises(UserError, match=f"{elsewhere} of sac seed 3 is being"):
         plan_grid(grid_config(logs, seeds=(3,), records=records))
     assert plan_grid(grid_config(logs, seeds=(3,), records=records))[0].action == "new"
+
+
+def test_a_half_written_evaluations_file_reads_as_none_and_progress_falls_back_to_the_checkpoint(tmp_path):
+    folder = make_run(tmp_path / "logs", "sac", 0, "checkpoint")
+    write_evaluations(folder, [400, 800])
+    assert latest_env_steps(folder) == 800
+    whole = (folder / "evaluations.npz").read_bytes()
+    for cut in (len(whole) // 3, len(whole) - 5):  # cut in the middle, then just short of the end
+        (folder / "evaluations.npz").write_bytes(whole[:cut])
+        assert read_evaluations(folder) is None
+        assert latest_env_steps(folder) == 500
 
 
 def test_seeds_and_flags():

@@ -26,3 +26,7 @@ def test_curve_of_a_run_folder(tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 5000
     with pytest.raises(UserError, match="no evaluations.npz"):
         load_eval_curve(tmp_path)
+    whole = (run / "evaluations.npz").read_bytes()
+    (run / "evaluations.npz").write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(UserError, match="evaluations.npz is truncated or corrupt"):
+        load_eval_curve(run)

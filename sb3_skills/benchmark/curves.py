@@ -10,6 +10,7 @@ import yaml
 
 from sb3_skills.common.errors import UserError
 from sb3_skills.envs.picture import new_figure
+from sb3_skills.experiment.run_folder import EVALUATIONS_FILE, read_evaluations
 
 
 @dataclass(frozen=True)
@@ -25,10 +26,12 @@ class EvalCurve:
 def load_eval_curve(run_folder: str | Path) -> EvalCurve:
     """The curve of a run folder's ``evaluations.npz``, labelled ``ALGO seed N`` from its ``config.yml``."""
     run_folder = Path(run_folder)
-    path = run_folder / "evaluations.npz"
+    path = run_folder / EVALUATIONS_FILE
     if not path.is_file():
-        raise UserError(f"{run_folder} has no evaluations.npz; is it a run folder of scripts/train.py?")
-    data = np.load(path)
+        raise UserError(f"{run_folder} has no {EVALUATIONS_FILE}; is it a run folder of scripts/train.py?")
+    data = read_evaluations(run_folder)
+    if data is None or not {"timesteps", "successes", "results"} <= data.keys():
+        raise UserError(f"{path} is truncated or corrupt; its run's evaluations cannot be read.")
     config_path = run_folder / "config.yml"
     config = yaml.safe_load(config_path.read_text()) if config_path.is_file() else {}
     label = f"{config.get('algo', run_folder.parent.name)} seed {config.get('seed')}"

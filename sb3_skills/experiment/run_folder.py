@@ -24,6 +24,7 @@ import os
 import socket
 import sys
 import time
+import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -187,11 +188,11 @@ def read_resume_state(run_dir: Path) -> dict[str, Any] | None:
 
 def read_evaluations(run_dir: Path) -> dict[str, np.ndarray] | None:
     """The arrays of :data:`EVALUATIONS_FILE` (``timesteps`` in env steps, ``results``, ``ep_lengths``,
-    ``successes``); None for a missing or unreadable file."""
+    ``successes``); None for a missing, truncated or corrupt file."""
     try:
         with np.load(Path(run_dir) / EVALUATIONS_FILE) as data:
             return {key: data[key] for key in data.files}
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, EOFError, NotImplementedError, zipfile.BadZipFile):
         return None
 
 
