@@ -20,7 +20,8 @@ Each run's record (its evaluations and configuration, a small JSON) goes to --re
 it ends, and a run with no folder here whose record reaches the budget is skipped: commit the records, and
 a grid continued on another machine or in a fresh clone runs only what is missing.
 The grid prints a line for each run as it reports (its env steps and last evaluation) and a summary at the
-end. Ctrl-C or SIGTERM stops the runs, each at its last checkpoint, and so does the grid itself after
+end. Ctrl-C or SIGTERM stops the runs, each after a checkpoint at its next rollout boundary (about a minute at
+most, but at once at an evaluation, keeping the last checkpoint), and so does the grid itself after
 --stop-after hours (on a machine that ends its processes after a while, stop the grid before it does, and
 leave time for scripts/aggregate.py); a run whose Ray worker died is said so at the end, and the next call
 resumes it. Exits non-zero when a run failed or was lost; the others run on.
@@ -126,7 +127,7 @@ def parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument(
         "--stop-after", type=float, default=None, metavar="HOURS",
-        help="stop the runs at their last checkpoints (as Ctrl-C does) this many hours after the grid "
+        help="stop the runs, each after a checkpoint (as Ctrl-C does), this many hours after the grid "
         "starts; the same command resumes them (default: run until done)",
     )  # fmt: skip
     p.add_argument(

@@ -124,7 +124,7 @@ def main() -> None:
                 run = wait_for_run_folder(before, algo_folder, process)
                 evaluations, trained_at = watch(run, process, args.success, args.max_env_steps, train_start)
             finally:
-                if process.poll() is None:  # as the grid stops its runs: each keeps its last checkpoint
+                if process.poll() is None:  # as the grid stops its runs: each after a checkpoint
                     process.terminate()
                     process.wait()
 

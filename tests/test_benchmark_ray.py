@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import ray
+import yaml
 
 from sb3_skills.benchmark.ray_grid import Grid
 from sb3_skills.benchmark.records import read_record, record_path
@@ -112,16 +113,24 @@ def test_an_interrupted_grid_on_a_cluster_resumes_to_the_records_of_an_uninterru
         "the run finished first"
     )
     assert read_record(record_path(records, "sac", SHORT_MAZE, 0))["finished"] is False
+    # the SIGTERM came after the checkpoint at 100, and the run saved another where it stopped
+    stopped_at = yaml.safe_load((folder / "resume.yml").read_text())["env_steps"]
+    assert 100 <= stopped_at < 200
+    assert "interrupted: stopped after the checkpoint of" in (logs / "sac" / "seed_0.log").read_text()
 
     monkeypatch.setattr(Grid, "_report", report)
     monkeypatch.setenv("RAY_ADDRESS", ray_head)
     code, out, err = benchmark(argv, monkeypatch)
     assert code == 0, out + err
-    assert "start    sac seed 0 on " in out and f"resume {folder} from 100 env steps" in out
+    assert "start    sac seed 0 on " in out and f"resume {folder} from {stopped_at} env steps" in out
     assert (folder / f"{RUN}.zip").is_file() and not (logs / "sac" / f"{RUN}_2").exists()
     assert (logs / "sac" / "seed_0.log").read_text().count("\n=== ") == 2
     resumed = without_provenance(record_path(records, "sac", SHORT_MAZE, 0))
-    assert resumed == without_provenance(record_path(reference, "sac", SHORT_MAZE, 0))
+    whole = without_provenance(record_path(reference, "sac", SHORT_MAZE, 0))
+    # a stop in an episode cuts it, and the resumed run's next one ends after the budget (README: a kill)
+    assert resumed.pop("training_episodes")["env_steps"] == ([100, 200] if stopped_at == 100 else [100])
+    whole.pop("training_episodes")
+    assert resumed == whole
 
 
 def test_a_grid_stops_its_runs_at_their_checkpoints_when_its_time_is_up(tmp_path, monkeypatch):

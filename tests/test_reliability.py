@@ -1,6 +1,7 @@
 """Reliability: one-sentence errors of the tools, resuming killed runs, non-finite values, same seed same
 run."""
 
+import os
 import re
 import signal
 import socket
@@ -10,6 +11,7 @@ import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -24,7 +26,9 @@ from sb3_skills.common.errors import NonFiniteError, UserError, check_finite
 from sb3_skills.common.files import AtomicCSVOutputFormat
 from sb3_skills.data import collect_dataset
 from sb3_skills.envs.maze import PointMazeTaskEnv
+from sb3_skills.experiment import callbacks
 from sb3_skills.experiment.algos import ALGOS
+from sb3_skills.experiment.callbacks import EnvStepCheckpointCallback, stop_at_checkpoint_on_signal
 from sb3_skills.experiment.evaluate import evaluate, evaluate_parser
 from sb3_skills.experiment.run_folder import lock_run_folder, run_folder_holder
 from sb3_skills.experiment.train import train, train_parser
@@ -256,6 +260,12 @@ def _train(tmp_path, algo, log_folder, n_timesteps, *extra):
 # The maze with episodes of 150 env steps, so that some end before the kill and some after
 gym.register("tests/ShortMaze-v0", entry_point=PointMazeTaskEnv, max_episode_steps=150)
 SHORT = "tests-ShortMaze-v0"
+LAUNCH_SHORT_MAZE = (  # scripts/train.py in a process that knows the short maze
+    "import runpy, sys, gymnasium as gym; import sb3_skills.envs.maze as maze; "
+    "gym.register('tests/ShortMaze-v0', entry_point=maze.PointMazeTaskEnv, max_episode_steps=150); "
+    f"sys.argv = ['train.py', *sys.argv[1:]]; runpy.run_path({str(REPO / 'scripts' / 'train.py')!r}, "
+    "run_name='__main__')"
+)
 
 
 @pytest.mark.parametrize("algo", ["spirl", "skimo"])
@@ -263,13 +273,9 @@ def test_a_killed_run_resumes_to_where_it_would_have_ended(tmp_path, algo):
     n, flags = 800, ["--env", "tests/ShortMaze-v0", "--save-freq", "200", "--eval-freq", "400"]
     argv = _tiny_run_argv(tmp_path, algo, tmp_path / "killed", n, *flags)
     run_dir = tmp_path / "killed" / algo / f"{SHORT}_1"
-    launch = (  # scripts/train.py in a process that knows the short maze
-        "import runpy, sys, gymnasium as gym; import sb3_skills.envs.maze as maze; "
-        "gym.register('tests/ShortMaze-v0', entry_point=maze.PointMazeTaskEnv, max_episode_steps=150); "
-        f"sys.argv = ['train.py', *sys.argv[1:]]; runpy.run_path({str(REPO / 'scripts' / 'train.py')!r}, "
-        "run_name='__main__')"
+    process = subprocess.Popen(
+        [sys.executable, "-c", LAUNCH_SHORT_MAZE, *argv], cwd=tmp_path, env=script_env()
     )
-    process = subprocess.Popen([sys.executable, "-c", launch, *argv], cwd=tmp_path, env=script_env())
     try:
         while not (run_dir / "resume.yml").exists() and process.poll() is None:
             time.sleep(0.01)
@@ -306,6 +312,93 @@ def test_a_killed_run_resumes_to_where_it_would_have_ended(tmp_path, algo):
     if algo == "skimo":  # SkiMo's sequence buffer round-trips through SB3's pickle
         assert isinstance(buffers[0], SequenceReplayBuffer)
         assert buffers[0].sample_sequences(4, 3).mask.shape == (4, 3)
+
+
+@pytest.mark.parametrize(("algo", "rollout"), [("spirl", 10), ("skimo", 100)])
+def test_a_sigterm_stops_the_run_after_a_checkpoint_at_its_next_rollout_boundary(tmp_path, algo, rollout):
+    """No env step is lost: the run saves where it stopped (a rollout is one skill of SPiRL, train_every env
+    steps of SkiMo), exits 130 saying so, and resumes to the run of the whole budget (the same updates)."""
+    n, flags = 800, ["--env", "tests/ShortMaze-v0", "--save-freq", "100000", "--eval-freq", "-1"]
+    argv = _tiny_run_argv(tmp_path, algo, tmp_path / "stopped", n, *flags)
+    run_dir = tmp_path / "stopped" / algo / f"{SHORT}_1"
+    monitor = run_dir / "0.monitor.csv"
+    process = subprocess.Popen(
+        [sys.executable, "-c", LAUNCH_SHORT_MAZE, *argv],
+        cwd=tmp_path,
+        env=script_env(),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:  # once the first episode has ended (the Monitor's two header lines, then a row)
+        while process.poll() is None and (not monitor.exists() or len(monitor.read_text().splitlines()) < 3):
+            time.sleep(0.01)
+        process.send_signal(signal.SIGTERM)
+        _, err = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 130 and not (run_dir / f"{SHORT}.zip").exists(), err
+    stopped_at = yaml.safe_load((run_dir / "resume.yml").read_text())["env_steps"]
+    assert 150 <= stopped_at < n and stopped_at % rollout == 0, stopped_at
+    assert "Stopping at the next rollout boundary, after a checkpoint" in err
+    assert err.strip().endswith(
+        f"interrupted: stopped after the checkpoint of {stopped_at} env steps in {run_dir}; "
+        f"`--resume {run_dir}` continues the run"
+    )
+
+    assert train(train_parser().parse_args(["--resume", str(run_dir), "--verbose", "0"])) == run_dir
+    reference = _train(tmp_path, algo, tmp_path / "whole", n, *flags)
+    resumed, whole = (
+        ALGOS[algo].algo_class.load(f / f"{SHORT}.zip", device="cpu") for f in (run_dir, reference)
+    )
+    assert resumed.num_timesteps == whole.num_timesteps == n
+    assert resumed._n_updates == whole._n_updates > 0
+
+
+def test_a_signal_at_an_evaluation_stops_the_run_at_once_keeping_its_last_checkpoint(tmp_path, monkeypatch):
+    """A SIGTERM during an evaluation (here the one at 200 env steps, before the checkpoint at 200 is taken at
+    the next rollout boundary) does not wait for it; one before it skips it."""
+
+    def evaluation_interrupted_by_sigterm(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(30)  # the handler raises in this thread, ending the sleep
+        raise AssertionError("the SIGTERM did not stop the evaluation")
+
+    evaluation = callbacks.EnvStepEvalCallback(eval_env=None, eval_freq=200)  # type: ignore[arg-type]
+    evaluation.stop_requested = True
+    with pytest.raises(KeyboardInterrupt):
+        evaluation.evaluate()  # before it touches the model or the env
+
+    monkeypatch.setattr(callbacks, "evaluate_policy", evaluation_interrupted_by_sigterm)
+    flags = ["--save-freq", "100", "--eval-freq", "200"]
+    with pytest.raises(
+        KeyboardInterrupt, match=r"keeps its last checkpoint, of 100 env steps, for --resume$"
+    ):
+        _train(tmp_path, "spirl", tmp_path / "logs", 400, *flags)
+    run_dir = tmp_path / "logs" / "spirl" / f"{RUN}_1"
+    assert yaml.safe_load((run_dir / "resume.yml").read_text())["env_steps"] == 100
+    assert not (run_dir / "evaluations.npz").exists() and not (run_dir / f"{RUN}.zip").exists()
+
+
+def test_a_second_ctrl_c_or_a_signal_during_an_evaluation_stops_at_once(tmp_path):
+    checkpoint = EnvStepCheckpointCallback(100, tmp_path)
+    evaluation = SimpleNamespace(evaluating=False)  # all the handler reads of an EnvStepEvalCallback
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with stop_at_checkpoint_on_signal(checkpoint, evaluation):  # type: ignore[arg-type]
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.1)
+        assert checkpoint.stop_requested
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)  # the handler raises in this thread, ending the sleep
+    checkpoint.stop_requested = False
+    with stop_at_checkpoint_on_signal(checkpoint, evaluation):  # type: ignore[arg-type]
+        evaluation.evaluating = True
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+    assert not checkpoint.stop_requested
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
 
 
 def test_resume_refuses_other_flags_and_finished_runs(tmp_path):

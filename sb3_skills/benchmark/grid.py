@@ -120,6 +120,16 @@ class Job:
     def log_path(self, log_folder: Path) -> Path:
         return log_folder / self.algo / f"seed_{self.seed}.log"
 
+    def last_log_line(self, log_folder: Path) -> str:
+        """The last line of its log that is not blank ("" if there is none or it cannot be read)."""
+        try:
+            with open(self.log_path(log_folder), "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 4096))
+                lines = [line for line in f.read().decode(errors="replace").splitlines() if line.strip()]
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
 
 def new_run_command(config: GridConfig, algo: str, seed: int) -> list[str]:
     """The train.py command of a fresh run of ``algo`` with ``seed``."""

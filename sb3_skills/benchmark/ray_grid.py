@@ -12,15 +12,15 @@ runs' output goes to their log files, not to the driver.
 calling :func:`~sb3_skills.experiment.train.train` in the worker: a run is then exactly the command a user
 would start by hand (the one ``--dry-run`` shows, and the run folder's ``command.txt``); each run has a
 process of its own for torch's threads, seeds and memory, which a reused worker would carry from one run to
-the next; a cancel or a SIGTERM stops the run at once with its last checkpoint, which is all ``--resume``
-needs, wherever the run was in an update; and a crash of a run is its exit code, not a lost worker. The
-task reads the run's output and sends a report at each evaluation and checkpoint, at which the grid prints
-a line (when the run got further) and writes the run's record.
+the next; a cancel or a SIGTERM stops the run at its next rollout boundary, after a checkpoint, which is all
+``--resume`` needs; and a crash of a run is its exit code, not a lost worker. The task reads the run's
+output and sends a report at each evaluation and checkpoint, at which the grid prints a line (when the run
+got further) and writes the run's record.
 
 **Interrupting the grid** (Ctrl-C, SIGTERM, or its ``deadline``: ``--stop-after``) cancels the tasks; each
-sends its run SIGTERM, and the run keeps its last checkpoint. The runs on the grid's own host are sent SIGTERM
+sends its run SIGTERM, and the run stops after a checkpoint. The runs on the grid's own host are sent SIGTERM
 directly as well, as a cancel does not always reach a task that waits on its run's output. A run whose worker
-dies (a lost node, a killed worker: the kernel then ends its train.py too) is reported as ``lost`` in one
+dies (a lost node, a killed worker: the kernel then sends its train.py SIGTERM) is reported as ``lost`` in one
 sentence at the end; Ray does not retry it, as a retry of a new run would start a second run folder, and the
 next call resumes it from its checkpoint.
 
@@ -43,7 +43,6 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import IO, Any
 
 from sb3_skills.benchmark import run_task
@@ -77,7 +76,7 @@ except ImportError:  # the `benchmark` extra
 
 INSTALL = 'pip install -e ".[benchmark]"'
 CONNECT_TIMEOUT_S = 10.0
-STOP_WAIT_S = 60.0  # how long an interrupted grid waits for its runs to stop before it leaves them to Ray
+STOP_WAIT_S = 120.0  # how long an interrupted grid waits for its runs to stop before it leaves them to Ray
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
@@ -169,6 +168,13 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+def _alive(pid: int) -> bool:
+    with contextlib.suppress(ProcessLookupError, PermissionError):  # gone, or its pid reused by another user
+        os.kill(pid, 0)
+        return True
+    return False
+
+
 class Grid:
     """Runs the jobs of :func:`plan_grid` as Ray tasks and reports their progress.
 
@@ -210,7 +216,7 @@ class Grid:
     def run(self) -> list[Job]:
         """Runs every job that needs running; returns the jobs (``result`` says how each went).
 
-        Ctrl-C or SIGTERM stops the running runs (each keeps its last checkpoint) and raises
+        Ctrl-C or SIGTERM stops the running runs (each after a checkpoint) and raises
         KeyboardInterrupt with the rest marked ``interrupted``; running the same grid again takes them up.
         """
         to_run = [job for job in self.plan if job.action != "skip"]
@@ -341,7 +347,7 @@ class Grid:
             return
         job.result = "failed"
         log_path = job.log_path(self.config.log_folder)
-        reason = _tail(log_path) or "no output"
+        reason = job.last_log_line(self.config.log_folder) or "no output"
         if returncode == 0:
             reason = f"exited 0 without a final model; {reason}"
         job.message = f"{job.name} failed: exit {returncode}: {reason} (log: {log_path})."
@@ -366,16 +372,15 @@ class Grid:
     def _interrupt(self, running: dict[Any, Job]) -> None:
         """Cancels the tasks and waits for them to stop their runs, then records how far each got."""
         started = sum(job.result == "running" for job in running.values())
-        self.say(f"interrupted: stopping {started} running runs (each keeps its last checkpoint)")
+        self.say(f"interrupted: stopping {started} running runs, each after a checkpoint")
         for gen in running:
             ray.cancel(gen)
-        # A cancel does not always reach a task that waits on its run's output (seen with Ray 2.60 on a loaded
-        # machine), so the runs on this host are also sent SIGTERM directly; they stop at their checkpoint and
-        # their tasks end with them.
-        host = socket.gethostname()
+        # a cancel does not always reach a task that waits on its run's output (Ray 2.60, a loaded machine)
+        host, here = socket.gethostname(), []
         for job in running.values():
             where, pid = self._processes.get(job.name, (None, None))
             if where == host and pid is not None:
+                here.append(pid)
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGTERM)
         jobs = list(running.values())
@@ -388,8 +393,13 @@ class Grid:
                 except (StopIteration, RayError):
                     del running[gen]
                     continue
-                if kind == "exit":  # it ended by itself
-                    self._finish(running.pop(gen), content[0])
+                if kind == "exit":  # it ended by itself, done (0) or stopped (interrupted, below)
+                    job = running.pop(gen)
+                    if content[0] == 0:
+                        self._finish(job, 0)
+        # a cancelled task reads as ended at once, while its run is still saving its checkpoint
+        while any(map(_alive, here)) and time.monotonic() < deadline:
+            time.sleep(run_task.WAIT_S)
         for job in jobs:
             if job.result in ("pending", "running"):
                 job.result = "interrupted"
@@ -408,13 +418,3 @@ class Grid:
                 update_record(self.config.records, record)
         except (UserError, OSError, TypeError, ValueError) as err:
             self.say(f"record   {run.algo} seed {run.seed} not written: {err}")
-
-
-def _tail(path: Path, n_lines: int = 1) -> str:
-    try:
-        with open(path, "rb") as f:
-            f.seek(max(0, f.seek(0, os.SEEK_END) - 4096))
-            lines = [line for line in f.read().decode(errors="replace").splitlines() if line.strip()]
-    except OSError:
-        return ""
-    return " / ".join(lines[-n_lines:])

@@ -17,6 +17,7 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
+from typing import IO
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 # A cancel reaches the task as a KeyboardInterrupt raised between two bytecodes of this thread, not in a
@@ -47,7 +48,7 @@ def run_command(
     ``("report", line)`` for each output line that begins with one of
     ``report_prefixes``, and last ``("exit", returncode)``, or ``("error", sentence)`` when it cannot start.
 
-    A cancel of the task sends the run SIGTERM and waits for it to end: it keeps its last checkpoint.
+    A cancel of the task sends the run SIGTERM and waits for it to end: it stops after a checkpoint.
     """
     host = socket.gethostname()
     if not os.path.isdir(cwd):
@@ -76,20 +77,27 @@ def run_command(
         threading.Thread(target=_lines, args=(process.stdout, lines), daemon=True).start()
         try:
             yield ("start", host, process.pid)
-            while True:
-                try:
-                    line = lines.get(timeout=WAIT_S)
-                except queue.Empty:
-                    continue
-                if line is None:
-                    break
-                log.write(line)
-                log.flush()
-                text = line.decode(errors="replace").strip()
+            for text in _logged(lines, log):
                 if text.startswith(tuple(report_prefixes)):
                     yield ("report", text)
             yield ("exit", process.wait())
         except BaseException:  # the cancel of an interrupted grid, or the generator closed
             process.terminate()
+            for _ in _logged(lines, log):  # the run stops after a checkpoint; its last lines say where
+                pass
             process.wait()
             raise
+
+
+def _logged(lines: queue.Queue, log: IO[bytes]) -> Iterator[str]:
+    """The run's output lines as they come, each appended to its log first, until its end (None)."""
+    while True:
+        try:
+            line = lines.get(timeout=WAIT_S)
+        except queue.Empty:
+            continue
+        if line is None:
+            return
+        log.write(line)
+        log.flush()
+        yield line.decode(errors="replace").strip()

@@ -1,4 +1,5 @@
-"""Callbacks of the training front end that count low-level env steps, and atomic model saving.
+"""Callbacks of the training front end that count low-level env steps, atomic model saving, and a stop on
+SIGINT or SIGTERM at a fresh checkpoint.
 
 SB3's ``EvalCallback`` and ``CheckpointCallback`` fire every ``n`` *calls*, which on a SkillEnv are skills,
 not env steps. These fire when ``num_timesteps`` (env steps, see :mod:`sb3_skills.common.env_steps`)
@@ -7,7 +8,12 @@ crosses a multiple of their frequency, so every algorithm is evaluated and saved
 
 from __future__ import annotations
 
+import contextlib
 import io
+import os
+import signal
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +63,11 @@ class FiniteCheckCallback(BaseCallback):
         return True
 
 
+class TrainingStopped(KeyboardInterrupt):
+    """Raised at the rollout boundary where a run asked to stop (:func:`stop_at_checkpoint_on_signal`) saved
+    its checkpoint; its message says where, for ``--resume``."""
+
+
 class EnvStepCheckpointCallback(BaseCallback):
     """Saves a checkpoint at the first rollout boundary after every ``save_freq`` env steps, and at the end of
     training, holding everything ``train.py --resume`` needs (zoo naming):
@@ -66,6 +77,9 @@ class EnvStepCheckpointCallback(BaseCallback):
     kept) and, last, :data:`RESUME_FILE`, which names the two and records how many lines each ``*.csv`` log
     of ``save_path`` had. Every file is written atomically and the older buffer is deleted only after
     ``resume.yml`` names the newer one, so a kill at any moment leaves a whole checkpoint to resume from.
+
+    Once ``stop_requested`` is set (by :func:`stop_at_checkpoint_on_signal`), the next rollout boundary saves
+    a checkpoint and raises :class:`TrainingStopped`.
     """
 
     def __init__(
@@ -75,6 +89,7 @@ class EnvStepCheckpointCallback(BaseCallback):
         self.save_freq = save_freq
         self.save_path = Path(save_path)
         self.name_prefix = name_prefix
+        self.stop_requested = False
 
     def _on_training_start(self) -> None:
         self._next_save = (self.model.num_timesteps // self.save_freq + 1) * self.save_freq
@@ -83,9 +98,16 @@ class EnvStepCheckpointCallback(BaseCallback):
     # Between rollouts, not in _on_step: there the newest transition is not yet in the replay buffer, and the
     # updates of the rollout are still to come, so a run resumed from there would lose both.
     def _on_rollout_start(self) -> None:
-        if self.num_timesteps >= self._next_save:
+        stopping = self.stop_requested  # read once: a signal may set it at any bytecode
+        unsaved = self.num_timesteps > self._saved_at or not (self.save_path / RESUME_FILE).is_file()
+        if self.num_timesteps >= self._next_save or (stopping and unsaved):
             self.save()
             self._next_save = (self.num_timesteps // self.save_freq + 1) * self.save_freq
+        if stopping:
+            raise TrainingStopped(
+                f"stopped after the checkpoint of {self._saved_at} env steps in {self.save_path}; "
+                f"`--resume {self.save_path}` continues the run"
+            )
 
     def _on_step(self) -> bool:
         return True
@@ -156,6 +178,8 @@ class EnvStepEvalCallback(BaseCallback):
         self.results: list[list[float]] = []
         self.ep_lengths: list[list[int]] = []
         self.successes: list[list[bool]] = []
+        self.evaluating = False
+        self.stop_requested = False  # set by stop_at_checkpoint_on_signal
 
     def continue_from(self, env_steps: int) -> None:
         """Takes up the evaluations in ``log_path/evaluations.npz`` up to ``env_steps`` (a resumed run)."""
@@ -196,22 +220,31 @@ class EnvStepEvalCallback(BaseCallback):
             )
 
     def evaluate(self) -> None:
-        """One evaluation: logs, appends to evaluations.npz, and keeps the best model."""
+        """One evaluation: logs, appends to evaluations.npz, and keeps the best model.
+
+        With a stop requested, KeyboardInterrupt instead: a stop does not wait for an evaluation, which for a
+        planner can take half an hour, and skipping it would leave it out of the resumed run."""
+        if self.stop_requested:
+            raise KeyboardInterrupt
         episode_successes: list[bool] = []
 
         def record_success(locals_: dict[str, Any], _globals: dict[str, Any]) -> None:
             if locals_["done"]:
                 episode_successes.append(bool(locals_["info"].get("is_success", False)))
 
-        rewards, lengths = evaluate_policy(
-            self.model,
-            self.eval_env,
-            n_eval_episodes=self.n_eval_episodes,
-            deterministic=self.deterministic,
-            return_episode_rewards=True,
-            callback=record_success,
-            warn=False,
-        )
+        self.evaluating = True
+        try:
+            rewards, lengths = evaluate_policy(
+                self.model,
+                self.eval_env,
+                n_eval_episodes=self.n_eval_episodes,
+                deterministic=self.deterministic,
+                return_episode_rewards=True,
+                callback=record_success,
+                warn=False,
+            )
+        finally:
+            self.evaluating = False
         assert isinstance(rewards, list) and isinstance(lengths, list)
         self.timesteps.append(self.num_timesteps)
         self.results.append(rewards)
@@ -242,3 +275,44 @@ class EnvStepEvalCallback(BaseCallback):
             self.best_mean_reward = mean_reward
             if self.best_model_save_path is not None:
                 save_model_atomic(self.model, self.best_model_save_path / BEST_MODEL_FILE)
+
+
+STOPPING_MESSAGE = b"Stopping at the next rollout boundary, after a checkpoint (Ctrl-C again: at once).\n"
+
+
+@contextlib.contextmanager
+def stop_at_checkpoint_on_signal(
+    checkpoint: EnvStepCheckpointCallback, evaluation: EnvStepEvalCallback | None = None
+) -> Iterator[None]:
+    """While in it, the first SIGINT (Ctrl-C) or SIGTERM has the run save a checkpoint at its next rollout
+    boundary and stop there (:class:`TrainingStopped`), so a stop loses no env steps. The wait is one rollout
+    and its updates: up to about a minute (TD-MPC plans each of its 500 env steps), and a few minutes once,
+    for SkiMo's catch-up round after its warm-up.
+
+    During an evaluation or at the start of one (:meth:`EnvStepEvalCallback.evaluate`), and at a second
+    SIGINT, the run stops at once (KeyboardInterrupt) and keeps its last checkpoint. A second SIGTERM changes
+    nothing, as an interrupted grid sends two (the cancel of its task and its own). A stop requested in the
+    last rollout lets the run finish. Outside the main thread it does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def request_stop(signum: int, _frame: object) -> None:
+        repeated_ctrl_c = checkpoint.stop_requested and signum == signal.SIGINT
+        if repeated_ctrl_c or (evaluation is not None and evaluation.evaluating):
+            raise KeyboardInterrupt
+        if not checkpoint.stop_requested:
+            checkpoint.stop_requested = True
+            if evaluation is not None:
+                evaluation.stop_requested = True
+            # to the file descriptor: print() would fail if the signal came in the middle of another print
+            with contextlib.suppress(OSError):
+                os.write(2, STOPPING_MESSAGE)
+
+    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -32,7 +32,9 @@ from sb3_skills.experiment.callbacks import (
     EnvStepCheckpointCallback,
     EnvStepEvalCallback,
     FiniteCheckCallback,
+    TrainingStopped,
     save_model_atomic,
+    stop_at_checkpoint_on_signal,
 )
 from sb3_skills.experiment.cli import add_num_threads_argument, configure_torch, run_main
 from sb3_skills.experiment.envs import add_env_arguments, check_env_id, load_algo_skills, make_env
@@ -121,7 +123,8 @@ def train_parser() -> argparse.ArgumentParser:
         "--save-freq",
         type=int,
         default=-1,
-        help="save a checkpoint every this many env steps; <= 0 disables (default: -1)",
+        help="save a checkpoint every this many env steps, and at a Ctrl-C or SIGTERM, at the next rollout "
+        "boundary before the run stops; <= 0 disables (default: -1)",
     )
     parser.add_argument(
         "-i", "--trained-agent", default=None, help="model zip to start from, in a new run folder (zoo)"
@@ -282,14 +285,14 @@ def _train(args: argparse.Namespace, run_lock: contextlib.ExitStack) -> Path:
     remaining = n_timesteps if state is None else n_timesteps - model.num_timesteps
     try:
         if remaining > 0:
-            model.learn(remaining, callback=callbacks, reset_num_timesteps=state is None)
+            with _stop_on_signal(callbacks):
+                model.learn(remaining, callback=callbacks, reset_num_timesteps=state is None)
+    except TrainingStopped:
+        raise
+    except KeyboardInterrupt:  # at an evaluation, or a second Ctrl-C
+        raise KeyboardInterrupt(_what_is_kept(run_dir, "last checkpoint")) from None
     except NonFiniteError as err:
-        checkpoint = read_resume_state(run_dir)
-        if checkpoint is not None:
-            steps = checkpoint["env_steps"]
-            kept = f"{run_dir} keeps its last good checkpoint, of {steps} env steps, for --resume"
-        else:
-            kept = f"{run_dir} has no checkpoint (train with --save-freq to keep one)"
+        kept = _what_is_kept(run_dir, "last good checkpoint")
         raise UserError(
             f"Training stopped: {err.what} became {err.value} at env step {err.env_step}; {kept}."
         ) from None
@@ -298,6 +301,23 @@ def _train(args: argparse.Namespace, run_lock: contextlib.ExitStack) -> Path:
     if args.verbose:
         print(f"Saved the final model to {final} after {model.num_timesteps} env steps")
     return run_dir
+
+
+def _what_is_kept(run_dir: Path, checkpoint_name: str) -> str:
+    """What a run stopped in the middle of its training leaves for ``--resume``, in words."""
+    checkpoint = read_resume_state(run_dir)
+    if checkpoint is None:
+        return f"{run_dir} has no checkpoint (train with --save-freq to keep one)"
+    return f"{run_dir} keeps its {checkpoint_name}, of {checkpoint['env_steps']} env steps, for --resume"
+
+
+def _stop_on_signal(callbacks: list[BaseCallback]) -> contextlib.AbstractContextManager:
+    """With checkpoints, SIGINT and SIGTERM stop the run at its next checkpoint; without, at once."""
+    checkpoint = next((c for c in callbacks if isinstance(c, EnvStepCheckpointCallback)), None)
+    if checkpoint is None:
+        return contextlib.nullcontext()
+    evaluation = next((c for c in callbacks if isinstance(c, EnvStepEvalCallback)), None)
+    return stop_at_checkpoint_on_signal(checkpoint, evaluation)
 
 
 def _prepare_run(
