@@ -99,8 +99,11 @@ class EnvStepCheckpointCallback(BaseCallback):
     # updates of the rollout are still to come, so a run resumed from there would lose both.
     def _on_rollout_start(self) -> None:
         stopping = self.stop_requested  # read once: a signal may set it at any bytecode
-        unsaved = self.num_timesteps > self._saved_at or not (self.save_path / RESUME_FILE).is_file()
-        if self.num_timesteps >= self._next_save or (stopping and unsaved):
+        # the file test only when stopping: this runs at every env step of a run that trains at each
+        unsaved = stopping and (
+            self.num_timesteps > self._saved_at or not (self.save_path / RESUME_FILE).is_file()
+        )
+        if self.num_timesteps >= self._next_save or unsaved:
             self.save()
             self._next_save = (self.num_timesteps // self.save_freq + 1) * self.save_freq
         if stopping:
