@@ -22,12 +22,14 @@ from sb3_skills.benchmark.records import read_record, record_path
 REPO = Path(__file__).resolve().parents[1]
 SHORT_MAZE = "tests.short_maze:ShortPointMaze40-v0"  # evaluations of 100 env steps
 RUN = "ShortPointMaze40-v0"
-# Tiny runs: 100 env steps of random actions, a checkpoint, then 100 of five updates each (so that a run
-# interrupted at its first checkpoint has seconds left to go), evaluated at 100 and 200
+# Tiny runs: 100 env steps of random actions, a checkpoint, then 100 of ten updates each, evaluated at 100 and
+# 200. The updates are what a run interrupted at its first checkpoint has left for the grid's SIGTERM to reach
+# it: 13 s on a 2-core machine busy with two other runs (6 s with five updates, with which the
+# interrupted-grid test failed once on a loaded machine).
 TINY = [
     "--algos", "sac", "--env", SHORT_MAZE, "-n", "200", "--eval-freq", "100", "--eval-episodes", "1",
     "--save-freq", "100", "-params", "learning_starts:100", "buffer_size:1000", "batch_size:16",
-    "gradient_steps:5", "policy_kwargs:dict(net_arch=[32, 32])",
+    "gradient_steps:10", "policy_kwargs:dict(net_arch=[32, 32])",
 ]  # fmt: skip
 PROVENANCE = ("recorded", "machine", "source", "wall_clock_s")  # how the records of one run may differ
 
