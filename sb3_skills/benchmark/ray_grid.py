@@ -385,18 +385,18 @@ class Grid:
                     os.kill(pid, signal.SIGTERM)
         jobs = list(running.values())
         deadline = time.monotonic() + STOP_WAIT_S  # a second Ctrl-C leaves them to ray.shutdown at once
-        while running and time.monotonic() < deadline:
-            ready, _ = ray.wait(list(running), num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
-            for gen in ready:
-                try:
-                    kind, *content = ray.get(next(gen))  # sent before the cancel arrived
-                except (StopIteration, RayError):
-                    del running[gen]
-                    continue
-                if kind == "exit":  # it ended by itself, done (0) or stopped (interrupted, below)
-                    job = running.pop(gen)
-                    if content[0] == 0:
-                        self._finish(job, 0)
+        # waits for the tasks' returns, not their streams: next() on an ended stream waits for its task's
+        # return, which a cancelled task may never send (a test hung there, on a loaded 2-core machine)
+        returns = {gen.completed(): gen for gen in running}
+        while returns and time.monotonic() < deadline:
+            ready, _ = ray.wait(list(returns), num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
+            for done in ready:
+                gen = returns.pop(done)
+                for item in gen:  # its task has returned, so its stream is complete: next() cannot block
+                    with contextlib.suppress(RayError):
+                        kind, *content = ray.get(item)  # sent before the cancel arrived
+                        if kind == "exit" and content[0] == 0:  # it ended by itself, done
+                            self._finish(running[gen], 0)
         # a cancelled task reads as ended at once, while its run is still saving its checkpoint
         while any(map(_alive, here)) and time.monotonic() < deadline:
             time.sleep(run_task.WAIT_S)
