@@ -31,6 +31,7 @@ from sb3_skills.benchmark.records import (
     update_record,
     wall_clock_seconds,
 )
+from sb3_skills.benchmark.statistics import improvement_probability, interquartile_mean
 from sb3_skills.benchmark.training_episodes import TrainingEpisodes
 from sb3_skills.common.errors import UserError
 from sb3_skills.common.files import atomic_write_bytes
@@ -183,6 +184,20 @@ def test_probability_of_improvement_at_every_budget_both_reached(tmp_path):
         "spirl": dict.fromkeys("0123", 2_000_000),
         "skimo_authors": dict.fromkeys("012", 1_000_000),
     }
+
+
+def test_the_bootstraps_metrics_are_rliables_to_the_last_bit():
+    # the bootstrap calls these in place of rliable's own metrics, so each must give the very same float
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        shape_x, shape_y = (int(rng.integers(1, 9)), 2), (int(rng.integers(1, 9)), 2)
+        x = rng.integers(0, 11, shape_x) / 10  # success rates of 10 episodes: many ties
+        y = rng.integers(0, 11, shape_y) / 10 if rng.random() < 0.5 else rng.random(shape_y)
+        assert interquartile_mean(x)[0] == metrics.aggregate_iqm(x)
+        assert improvement_probability(x, y) == metrics.probability_of_improvement(x, y)
+        assert improvement_probability(x, x) == metrics.probability_of_improvement(x, x) == 0.5
 
 
 def test_the_output_is_reproducible_and_leaves_numpy_alone(tmp_path):

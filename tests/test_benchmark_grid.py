@@ -415,6 +415,57 @@ def started_seeds(reports: list[int]) -> set[int]:
     return {seed for seed in reports if reports.count(seed) == 2}
 
 
+class EndedStream:
+    """A cancelled task's stream as Ray shows it: ended, and ready to ``ray.wait``, whether or not its task's
+    return ever comes; ``next()`` before the return waits for it (here: fails), after it gives the rest."""
+
+    def __init__(self, messages: list[tuple], returns: bool) -> None:
+        self.messages, self.returns = messages, returns
+        self.return_ref = object()
+
+    def completed(self) -> object:
+        return self.return_ref
+
+    def __iter__(self) -> EndedStream:
+        return self
+
+    def __next__(self) -> tuple:
+        if not self.returns:
+            raise AssertionError("next() on this stream waits for a return that never comes")
+        if not self.messages:
+            raise StopIteration
+        return self.messages.pop(0)
+
+
+def test_an_interrupt_gives_up_at_its_deadline_on_a_task_that_never_returns(tmp_path, monkeypatch):
+    from sb3_skills.benchmark import ray_grid
+
+    logs = tmp_path / "logs"
+    make_run(logs, "sac", 0, "done")  # seed 0 finished just before the interrupt; seed 1's task hangs
+    finished, hung = EndedStream([("report",), ("exit", 0)], returns=True), EndedStream([], returns=False)
+    returned = {finished: True, finished.return_ref: True, hung: True, hung.return_ref: False}
+
+    def wait(refs, num_returns, timeout):
+        ready = [ref for ref in refs if returned[ref]][:num_returns]
+        if not ready:
+            time.sleep(timeout)
+        return ready, [ref for ref in refs if ref not in ready]
+
+    monkeypatch.setattr(ray_grid.ray, "wait", wait)
+    monkeypatch.setattr(ray_grid.ray, "get", lambda message: message)
+    monkeypatch.setattr(ray_grid.ray, "cancel", lambda ref: None)
+    monkeypatch.setattr(ray_grid, "STOP_WAIT_S", 1.0)
+    out = io.StringIO()
+    grid = Grid(grid_config(logs, seeds=(0, 1)), out=out)
+    for job in grid.plan:
+        job.result, job.started = "running", time.monotonic()
+    started = time.monotonic()
+    grid._interrupt({finished: grid.plan[0], hung: grid.plan[1]})
+    assert time.monotonic() - started >= ray_grid.STOP_WAIT_S  # it waited for seed 1 to the deadline
+    assert [job.result for job in grid.plan] == ["done", "interrupted"]
+    assert "interrupted: stopping 2 running runs" in out.getvalue()
+
+
 def test_an_interrupt_stops_the_runs_at_their_checkpoints_and_records_them(tmp_path, ray_head):
     logs, records = tmp_path / "logs", tmp_path / "runs"
     logs.mkdir()

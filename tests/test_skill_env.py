@@ -134,6 +134,8 @@ def test_skill_env_uses_the_decoder_closed_loop():
         np.testing.assert_allclose(env.episode_observations[t + 1], ref_obs, atol=1e-4)
 
 
+# SkillEnv is a wrapper and is checked as one: Gymnasium's advice to check env.unwrapped does not apply
+@pytest.mark.filterwarnings("ignore:.*is different from the unwrapped version:UserWarning")
 def test_env_checkers_pass_on_skill_env():
     gym_check_env(make_maze_skill_env(), skip_render_check=True)
     sb3_check_env(make_maze_skill_env())
