@@ -192,10 +192,12 @@ def test_the_bootstraps_metrics_are_rliables_to_the_last_bit():
 
     rng = np.random.default_rng(0)
     for _ in range(500):
-        shape_x, shape_y = (int(rng.integers(1, 9)), 2), (int(rng.integers(1, 9)), 2)
+        n_tasks = int(rng.integers(1, 4))
+        shape_x, shape_y = (int(rng.integers(1, 9)), n_tasks), (int(rng.integers(1, 9)), n_tasks)
         x = rng.integers(0, 11, shape_x) / 10  # success rates of 10 episodes: many ties
         y = rng.integers(0, 11, shape_y) / 10 if rng.random() < 0.5 else rng.random(shape_y)
         assert interquartile_mean(x)[0] == metrics.aggregate_iqm(x)
+        assert interquartile_mean(y)[0] == metrics.aggregate_iqm(y)
         assert improvement_probability(x, y) == metrics.probability_of_improvement(x, y)
         assert improvement_probability(x, x) == metrics.probability_of_improvement(x, x) == 0.5
 

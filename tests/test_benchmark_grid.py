@@ -419,7 +419,7 @@ class EndedStream:
     """A cancelled task's stream as Ray shows it: ended, and ready to ``ray.wait``, whether or not its task's
     return ever comes; ``next()`` before the return waits for it (here: fails), after it gives the rest."""
 
-    def __init__(self, messages: list[tuple], returns: bool) -> None:
+    def __init__(self, messages: list, returns: bool) -> None:
         self.messages, self.returns = messages, returns
         self.return_ref = object()
 
@@ -429,7 +429,7 @@ class EndedStream:
     def __iter__(self) -> EndedStream:
         return self
 
-    def __next__(self) -> tuple:
+    def __next__(self) -> object:
         if not self.returns:
             raise AssertionError("next() on this stream waits for a return that never comes")
         if not self.messages:
@@ -438,32 +438,47 @@ class EndedStream:
 
 
 def test_an_interrupt_gives_up_at_its_deadline_on_a_task_that_never_returns(tmp_path, monkeypatch):
+    from ray.exceptions import TaskCancelledError
+
     from sb3_skills.benchmark import ray_grid
 
     logs = tmp_path / "logs"
-    make_run(logs, "sac", 0, "done")  # seed 0 finished just before the interrupt; seed 1's task hangs
-    finished, hung = EndedStream([("report",), ("exit", 0)], returns=True), EndedStream([], returns=False)
-    returned = {finished: True, finished.return_ref: True, hung: True, hung.return_ref: False}
+    make_run(logs, "sac", 0, "done")  # seed 0 finished just before the interrupt
+    cancelled = object()  # a stream's last item once the cancel reached its task
+    streams = [
+        EndedStream([("report",), ("exit", 0)], returns=True),
+        EndedStream([("report",), cancelled], returns=True),  # seed 1 stopped at the cancel
+        EndedStream([], returns=False),  # seed 2's task never returns
+    ]
+    ready_to_wait = {**dict.fromkeys(streams, True), **{s.return_ref: s.returns for s in streams}}
+    waits = []
 
-    def wait(refs, num_returns, timeout):
-        ready = [ref for ref in refs if returned[ref]][:num_returns]
+    def wait(refs, *, num_returns=1, timeout=None, fetch_local=True):
+        waits.append(timeout)
+        assert len(waits) < 20, "the interrupt went on waiting past its deadline"
+        ready = [ref for ref in refs if ready_to_wait[ref]][:num_returns]
         if not ready:
             time.sleep(timeout)
         return ready, [ref for ref in refs if ref not in ready]
 
+    def get(message):
+        if message is cancelled:
+            raise TaskCancelledError()
+        return message
+
     monkeypatch.setattr(ray_grid.ray, "wait", wait)
-    monkeypatch.setattr(ray_grid.ray, "get", lambda message: message)
+    monkeypatch.setattr(ray_grid.ray, "get", get)
     monkeypatch.setattr(ray_grid.ray, "cancel", lambda ref: None)
     monkeypatch.setattr(ray_grid, "STOP_WAIT_S", 1.0)
     out = io.StringIO()
-    grid = Grid(grid_config(logs, seeds=(0, 1)), out=out)
+    grid = Grid(grid_config(logs, seeds=(0, 1, 2)), out=out)
     for job in grid.plan:
         job.result, job.started = "running", time.monotonic()
     started = time.monotonic()
-    grid._interrupt({finished: grid.plan[0], hung: grid.plan[1]})
-    assert time.monotonic() - started >= ray_grid.STOP_WAIT_S  # it waited for seed 1 to the deadline
-    assert [job.result for job in grid.plan] == ["done", "interrupted"]
-    assert "interrupted: stopping 2 running runs" in out.getvalue()
+    grid._interrupt(dict(zip(streams, grid.plan)))
+    assert time.monotonic() - started >= ray_grid.STOP_WAIT_S  # it waited for seed 2 to the deadline
+    assert [job.result for job in grid.plan] == ["done", "interrupted", "interrupted"]
+    assert "interrupted: stopping 3 running runs" in out.getvalue()
 
 
 def test_an_interrupt_stops_the_runs_at_their_checkpoints_and_records_them(tmp_path, ray_head):

@@ -14,8 +14,9 @@ BOOTSTRAP_SEED = 0
 
 def interquartile_mean(scores: np.ndarray) -> np.ndarray:
     """The IQM over all runs and tasks, shape (1,): rliable's ``aggregate_iqm`` (scipy's 25 % ``trim_mean``)
-    in the same numpy steps: the bootstrap calls it once per resample, and scipy's argument handling made
-    each call about 12 times slower."""
+    in the same numpy steps, the same float for float64 scores without NaN (what the aggregate passes; a NaN
+    would be trimmed here, not returned): the bootstrap calls it once per resample, and scipy's argument
+    handling made each call about 12 times slower."""
     flat = np.ravel(scores).astype(float)
     cut = int(0.25 * flat.size)
     kept = np.partition(flat, (cut, flat.size - cut - 1))[cut : flat.size - cut]
@@ -24,8 +25,8 @@ def interquartile_mean(scores: np.ndarray) -> np.ndarray:
 
 def improvement_probability(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
     """P(X > Y) + P(X = Y) / 2 of a random run of X against one of Y, averaged over tasks: rliable's
-    ``probability_of_improvement`` (the Mann-Whitney U over n_x n_y) counted over all pairs, which with a
-    handful of seeds are few: 35 times faster than scipy's ``mannwhitneyu`` a call."""
+    ``probability_of_improvement`` (the Mann-Whitney U over n_x n_y, the same float on scores without NaN)
+    counted over all pairs, which with a handful of seeds are few: 35 times faster than ``mannwhitneyu``."""
     greater = scores_x[:, None, :] > scores_y[None, :, :]
     equal = scores_x[:, None, :] == scores_y[None, :, :]
     per_task = (greater.sum(axis=(0, 1)) + 0.5 * equal.sum(axis=(0, 1))) / (len(scores_x) * len(scores_y))
