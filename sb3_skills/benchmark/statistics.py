@@ -17,7 +17,7 @@ def interquartile_mean(scores: np.ndarray) -> np.ndarray:
     in the same numpy steps, the same float for float64 scores without NaN (what the aggregate passes; a NaN
     would be trimmed here, not returned): the bootstrap calls it once per resample, and scipy's argument
     handling made each call about 12 times slower."""
-    flat = np.ravel(scores).astype(float)
+    flat = np.asarray(scores, dtype=float).ravel()  # np.partition copies it; no copy before that
     cut = int(0.25 * flat.size)
     kept = np.partition(flat, (cut, flat.size - cut - 1))[cut : flat.size - cut]
     return np.array([kept.mean()])
