@@ -21,7 +21,7 @@ it ends, and a run with no folder here whose record reaches the budget is skippe
 a grid continued on another machine or in a fresh clone runs only what is missing.
 The grid prints a line for each run as it reports (its env steps and last evaluation) and a summary at the
 end. Ctrl-C or SIGTERM stops the runs, each after a checkpoint at its next rollout boundary (about a minute at
-most, but at once at an evaluation, keeping the last checkpoint), and so does the grid itself after
+most; an evaluation in progress is abandoned, and the resumed run makes it), and so does the grid itself after
 --stop-after hours (on a machine that ends its processes after a while, stop the grid before it does, and
 leave time for scripts/aggregate.py); a run whose Ray worker died is said so at the end, and the next call
 resumes it. Exits non-zero when a run failed or was lost; the others run on.

@@ -133,17 +133,20 @@ def test_the_interval_contains_the_population_iqm(tmp_path):
 
 def test_a_run_counts_only_at_the_budgets_it_has_reached(tmp_path):
     write_run(tmp_path, "sac", 0, [450_000, 500_004, 900_000], [0.1, 0.2, 0.3], done=False)  # killed at 900k
-    write_run(tmp_path, "sac", 1, [450_000, 500_500, 1_000_000], [0.4, 0.5, 0.6])
+    write_run(tmp_path, "sac", 1, [450_000, 500_501, 1_000_000], [0.4, 0.5, 0.6])
+    # its evaluation at 500k abandoned by a stop, and made at the checkpoint a rollout later
+    write_run(tmp_path, "sac", 2, [450_000, 500_484, 1_000_000], [0.7, 0.8, 0.9])
     curves = {c.seed: c for c in load_run_curves(tmp_path)[0]}
-    # an evaluation due at the budget lands a few env steps past it and counts; one well past does not
+    # an evaluation due at the budget lands up to a rollout past it and counts; one well past does not
     assert success_at(curves[0], 500_000) == pytest.approx(0.2)
     assert success_at(curves[1], 500_000) == pytest.approx(0.4)
+    assert success_at(curves[2], 500_000) == pytest.approx(0.8)
     assert success_at(curves[0], 1_000_000) is None
     result = aggregate(list(curves.values()), budgets=[500_000, 1_000_000, 2_000_000], reps=REPS)
-    assert table(result, "sac", 500_000)["n_seeds"] == 2
-    assert table(result, "sac", 1_000_000)["n_seeds"] == 1 and table(result, "sac", 1_000_000)[
+    assert table(result, "sac", 500_000)["n_seeds"] == 3
+    assert table(result, "sac", 1_000_000)["n_seeds"] == 2 and table(result, "sac", 1_000_000)[
         "iqm"
-    ] == pytest.approx(0.6)
+    ] == pytest.approx(0.75)
     nothing = {"iqm": None, "ci_low": None, "ci_high": None, "n_seeds": 0, "seeds": []}
     assert table(result, "sac", 2_000_000) == {**nothing, "training_episodes": nothing}
     assert result[P_IMPROVEMENT_KEY] is None  # neither skimo nor spirl ran

@@ -19,6 +19,7 @@ import pandas as pd
 import pytest
 import torch as th
 import yaml
+from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.save_util import load_from_pkl
 
 import sb3_skills  # noqa: F401
@@ -354,50 +355,90 @@ def test_a_sigterm_stops_the_run_after_a_checkpoint_at_its_next_rollout_boundary
     assert resumed._n_updates == whole._n_updates > 0
 
 
-def test_a_signal_at_an_evaluation_stops_the_run_at_once_keeping_its_last_checkpoint(tmp_path, monkeypatch):
-    """A SIGTERM during an evaluation (here the one at 200 env steps, before the checkpoint at 200 is taken at
-    the next rollout boundary) does not wait for it; one before it skips it."""
+@pytest.mark.parametrize("interrupted", ["at 200", "at the budget"])
+@pytest.mark.parametrize("algo", ["spirl", "skimo"])
+def test_a_signal_at_an_evaluation_leaves_it_to_the_resumed_run(
+    tmp_path, monkeypatch, capfd, algo, interrupted
+):
+    """A SIGTERM during an evaluation ends it without a record. At 200 env steps the run goes on to its
+    checkpoint at the next rollout boundary (at 200 for SPiRL, whose rollout is one skill; at 300 for SkiMo,
+    which trains every 150 env steps here) and stops there; at the budget, the last rollout ends, the final
+    checkpoint is taken, and the run stops without its final model. The resumed run makes the evaluation on
+    that checkpoint's model first, and goes on to the same end."""
+    budget_evaluation = interrupted == "at the budget"
+    evaluations_made = []
 
     def evaluation_interrupted_by_sigterm(*args, **kwargs):
+        if budget_evaluation and not evaluations_made:
+            evaluations_made.append(True)
+            return evaluate_policy(*args, **kwargs)
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(30)  # the handler raises in this thread, ending the sleep
         raise AssertionError("the SIGTERM did not stop the evaluation")
 
-    evaluation = callbacks.EnvStepEvalCallback(eval_env=None, eval_freq=200)  # type: ignore[arg-type]
-    evaluation.stop_requested = True
-    with pytest.raises(KeyboardInterrupt):
-        evaluation.evaluate()  # before it touches the model or the env
-
     monkeypatch.setattr(callbacks, "evaluate_policy", evaluation_interrupted_by_sigterm)
     flags = ["--save-freq", "100", "--eval-freq", "200"]
-    with pytest.raises(
-        KeyboardInterrupt, match=r"keeps its last checkpoint, of 100 env steps, for --resume$"
-    ):
-        _train(tmp_path, "spirl", tmp_path / "logs", 400, *flags)
-    run_dir = tmp_path / "logs" / "spirl" / f"{RUN}_1"
-    assert yaml.safe_load((run_dir / "resume.yml").read_text())["env_steps"] == 100
-    assert not (run_dir / "evaluations.npz").exists() and not (run_dir / f"{RUN}.zip").exists()
+    if algo == "skimo":
+        flags += ["-params", "train_every:150"]
+    with pytest.raises(callbacks.TrainingStopped, match=r"stopped after the checkpoint of \d+ env steps"):
+        _train(tmp_path, algo, tmp_path / "logs", 400, *flags)
+    assert "the evaluation in progress is abandoned (the resumed run makes it)" in capfd.readouterr().err
+    run_dir = tmp_path / "logs" / algo / f"{RUN}_1"
+    stopped_at = yaml.safe_load((run_dir / "resume.yml").read_text())["env_steps"]
+    expected = {"spirl": 400, "skimo": 450} if budget_evaluation else {"spirl": 200, "skimo": 300}
+    assert stopped_at == expected[algo]
+    assert not (run_dir / f"{RUN}.zip").exists()
+    before = []
+    if budget_evaluation:
+        with np.load(run_dir / "evaluations.npz") as evaluations:
+            before = evaluations["timesteps"].tolist()
+        assert before == [200]
+
+    monkeypatch.undo()
+    resume = train_parser().parse_args(["--resume", str(run_dir), "--verbose", "0"])
+    assert train(resume) == run_dir
+    with np.load(run_dir / "evaluations.npz") as evaluations:
+        made = evaluations["timesteps"].tolist()
+    assert made == [*before, stopped_at, *([400] * (stopped_at < 400))]
+    model = ALGOS[algo].algo_class.load(run_dir / f"{RUN}.zip", device="cpu")
+    assert model.num_timesteps == {"spirl": 400, "skimo": 450}[algo]
+
+    # resumed at its end with no evaluation left out (killed before its final model): nothing is made again
+    (run_dir / f"{RUN}.zip").unlink()
+    assert train(resume) == run_dir and (run_dir / f"{RUN}.zip").is_file()
+    with np.load(run_dir / "evaluations.npz") as evaluations:
+        assert evaluations["timesteps"].tolist() == made
 
 
-def test_a_second_ctrl_c_or_a_signal_during_an_evaluation_stops_at_once(tmp_path):
+def test_a_stop_before_an_evaluation_skips_it():
+    evaluation = callbacks.EnvStepEvalCallback(eval_env=None, eval_freq=200)  # type: ignore[arg-type]
+    evaluation.stop_requested = True
+    evaluation.evaluate()  # returns before it touches the model or the env
+    assert evaluation.timesteps == [] and evaluation.left_to_the_resumed_run and not evaluation.evaluating
+
+
+def test_a_second_ctrl_c_stops_at_once_and_a_signal_in_an_evaluation_abandons_it(tmp_path):
     checkpoint = EnvStepCheckpointCallback(100, tmp_path)
-    evaluation = SimpleNamespace(evaluating=False)  # all the handler reads of an EnvStepEvalCallback
+    # all the handler reads and sets of an EnvStepEvalCallback
+    evaluation = SimpleNamespace(evaluating=False, stop_requested=False, left_to_the_resumed_run=False)
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with stop_at_checkpoint_on_signal(checkpoint, evaluation):  # type: ignore[arg-type]
         os.kill(os.getpid(), signal.SIGINT)
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(0.1)
-        assert checkpoint.stop_requested
+        assert checkpoint.stop_requested and evaluation.stop_requested
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(5)  # the handler raises in this thread, ending the sleep
-    checkpoint.stop_requested = False
+    checkpoint.stop_requested = evaluation.stop_requested = False
     with stop_at_checkpoint_on_signal(checkpoint, evaluation):  # type: ignore[arg-type]
-        evaluation.evaluating = True
-        with pytest.raises(KeyboardInterrupt):
+        evaluation.evaluating = True  # abandoned; the run goes on to its checkpoint
+        with pytest.raises(callbacks.EvaluationAbandoned):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(5)
-    assert not checkpoint.stop_requested
+        assert checkpoint.stop_requested and evaluation.stop_requested
+        os.kill(os.getpid(), signal.SIGTERM)  # the second changes nothing, in an evaluation or not
+        time.sleep(0.1)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
 
 

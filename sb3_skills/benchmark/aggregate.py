@@ -8,10 +8,10 @@ outlier seed yet uses more runs than the median, and the 95 % stratified-bootstr
 it would move with other seeds. With 1 to 3 seeds the IQM is taken over the runs there are (rliable's
 trimmed mean keeps them all) and ``n_seeds`` says how few they were.
 
-A run's success rate at a budget is its evaluation at the budget or the last one before it. An evaluation due
-at the budget runs at the first decision boundary at or after it (up to one skill, H env steps, later per
-env), so one within :data:`BUDGET_SLACK` env steps past the budget counts as at it. A run whose evaluations
-never reach the budget does not count for it.
+A run's success rate at a budget is its evaluation at the budget or the last one before it. One due at the
+budget runs at the first decision boundary at or after it (a skill later at most), or, abandoned by a stop,
+on the resumed run's checkpoint (a rollout later at most), so one within :data:`BUDGET_SLACK` env steps past
+the budget counts as at it. A run whose evaluations never reach the budget does not count for it.
 """
 
 from __future__ import annotations
@@ -40,9 +40,9 @@ from sb3_skills.common.errors import UserError
 from sb3_skills.experiment.algos import ALGOS, BUDGETS
 from sb3_skills.experiment.run_folder import best_run, runs_by_key, scan_runs
 
-# Env steps past a budget at which an evaluation still counts as at it (module docstring): one skill of
-# H = 10 env steps, for up to 10 envs
-BUDGET_SLACK = 100
+# Env steps past a budget at which an evaluation still counts as at it (module docstring): one rollout of
+# SkiMo and TD-MPC (train_every, with one env), far from the next evaluation's
+BUDGET_SLACK = 500
 # (x, y) pairs whose P(x > y) the aggregate reports: SkiMo against SPiRL (the paper's claim), SkiMo against
 # SkiMo with its authors' settings (the evidence for skimo.yml's deviations), SkiMo with log pi in its score
 # against SkiMo, and the longer-pretrained skills against the same planner on the shipped ones

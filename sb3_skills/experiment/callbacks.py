@@ -65,7 +65,14 @@ class FiniteCheckCallback(BaseCallback):
 
 class TrainingStopped(KeyboardInterrupt):
     """Raised at the rollout boundary where a run asked to stop (:func:`stop_at_checkpoint_on_signal`) saved
-    its checkpoint; its message says where, for ``--resume``."""
+    its checkpoint, or after the final checkpoint of a run that a stop left without an evaluation; its message
+    says where, for ``--resume``."""
+
+
+class EvaluationAbandoned(KeyboardInterrupt):
+    """Raised by :func:`stop_at_checkpoint_on_signal` inside an evaluation, which then records nothing
+    (:meth:`EnvStepEvalCallback.evaluate`); a KeyboardInterrupt, so that no ``except Exception`` swallows
+    it."""
 
 
 class EnvStepCheckpointCallback(BaseCallback):
@@ -146,7 +153,8 @@ class EnvStepCheckpointCallback(BaseCallback):
 
 class EnvStepEvalCallback(BaseCallback):
     """Evaluates the policy every ``eval_freq`` env steps, and at the end of training when at least half a
-    period has passed since the last evaluation.
+    period has passed since the last evaluation; a resumed run (:meth:`continue_from`) first makes the
+    evaluation that a stop left out (:meth:`evaluate`).
 
     Records ``eval/mean_reward``, ``eval/mean_ep_length`` (env steps, when the low-level env is wrapped in a
     Monitor), ``eval/success_rate`` (``info["is_success"]`` at episode end) and ``time/env_steps``; writes
@@ -183,10 +191,13 @@ class EnvStepEvalCallback(BaseCallback):
         self.successes: list[list[bool]] = []
         self.evaluating = False
         self.stop_requested = False  # set by stop_at_checkpoint_on_signal
+        self.left_to_the_resumed_run = False  # an evaluation a stop skipped or abandoned
+        self._resumed = False
 
     def continue_from(self, env_steps: int) -> None:
         """Takes up the evaluations in ``log_path/evaluations.npz`` up to ``env_steps`` (a resumed run)."""
         assert self.log_path is not None
+        self._resumed = True
         path = self.log_path / EVALUATIONS_FILE
         if not path.is_file():
             return
@@ -199,8 +210,14 @@ class EnvStepEvalCallback(BaseCallback):
         self.best_mean_reward = max((float(np.mean(r)) for r in self.results), default=-np.inf)
 
     def _on_training_start(self) -> None:
-        self._start = self.model.num_timesteps
+        # a resumed run's evaluations (continue_from) go back to its start
+        self._start = 0 if self._resumed else self.model.num_timesteps
         self._next_eval = (self.model.num_timesteps // self.eval_freq + 1) * self.eval_freq
+        # a run resumed from the checkpoint that a stop took after abandoning (or skipping) the evaluation at
+        # the last multiple of eval_freq makes it now, on the model of that checkpoint
+        due = self._next_eval - self.eval_freq
+        if self._resumed and due > 0 and (not self.timesteps or self.timesteps[-1] < due):
+            self.evaluate()
 
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next_eval:
@@ -211,43 +228,52 @@ class EnvStepEvalCallback(BaseCallback):
     def _on_training_end(self) -> None:
         # The end adds an evaluation once half a period has passed since the last one, so evaluating costs at
         # most twice its periodic rate: a short trial (-n 3000 against the default 20k) is not dominated by an
-        # evaluation that can take minutes (episodes of up to 2000 planned env steps).
+        # evaluation that can take minutes (episodes of up to 2000 planned env steps). A run resumed at its
+        # end (learn(0), no calls) makes it here if a stop left it out.
         last = self.timesteps[-1] if self.timesteps else self._start
-        if self.n_calls > 0 and self.num_timesteps - last >= self.eval_freq / 2:
+        if self.num_timesteps - last >= self.eval_freq / 2:
             self.evaluate()
         elif self.n_calls > 0 and not self.timesteps and self.verbose:
             print(
                 f"No evaluation: the run's {self.num_timesteps - self._start} env steps are fewer than half "
-                "of "
-                f"--eval-freq {self.eval_freq}; evaluate the model with scripts/evaluate.py."
+                f"of --eval-freq {self.eval_freq}; evaluate the model with scripts/evaluate.py."
             )
 
     def evaluate(self) -> None:
         """One evaluation: logs, appends to evaluations.npz, and keeps the best model.
 
-        With a stop requested, KeyboardInterrupt instead: a stop does not wait for an evaluation, which for a
-        planner can take half an hour, and skipping it would leave it out of the resumed run."""
-        if self.stop_requested:
-            raise KeyboardInterrupt
+        A stop does not wait for an evaluation, which for a planner can take half an hour: with a stop
+        requested before or during it, it records nothing and sets ``left_to_the_resumed_run``. The run goes
+        on to its checkpoint at the next rollout boundary, or at the end of training, and stops there; the
+        resumed run makes the evaluation as it starts (``_on_training_start``, or ``_on_training_end`` of a
+        run resumed at its end)."""
         episode_successes: list[bool] = []
 
         def record_success(locals_: dict[str, Any], _globals: dict[str, Any]) -> None:
             if locals_["done"]:
                 episode_successes.append(bool(locals_["info"].get("is_success", False)))
 
-        self.evaluating = True
+        # Once `evaluating` is True a stop raises EvaluationAbandoned (before, it only sets stop_requested);
+        # the outer try also catches one handled in the finally clause, before `evaluating` is False again.
         try:
-            rewards, lengths = evaluate_policy(
-                self.model,
-                self.eval_env,
-                n_eval_episodes=self.n_eval_episodes,
-                deterministic=self.deterministic,
-                return_episode_rewards=True,
-                callback=record_success,
-                warn=False,
-            )
-        finally:
-            self.evaluating = False
+            try:
+                self.evaluating = True
+                if self.stop_requested:
+                    raise EvaluationAbandoned
+                rewards, lengths = evaluate_policy(
+                    self.model,
+                    self.eval_env,
+                    n_eval_episodes=self.n_eval_episodes,
+                    deterministic=self.deterministic,
+                    return_episode_rewards=True,
+                    callback=record_success,
+                    warn=False,
+                )
+            finally:
+                self.evaluating = False
+        except EvaluationAbandoned:
+            self.left_to_the_resumed_run = True
+            return
         assert isinstance(rewards, list) and isinstance(lengths, list)
         self.timesteps.append(self.num_timesteps)
         self.results.append(rewards)
@@ -281,6 +307,10 @@ class EnvStepEvalCallback(BaseCallback):
 
 
 STOPPING_MESSAGE = b"Stopping at the next rollout boundary, after a checkpoint (Ctrl-C again: at once).\n"
+ABANDONING_MESSAGE = (
+    b"Stopping: the evaluation in progress is abandoned (the resumed run makes it), then at the next rollout "
+    b"boundary, after a checkpoint (Ctrl-C again: at once).\n"
+)
 
 
 @contextlib.contextmanager
@@ -292,10 +322,14 @@ def stop_at_checkpoint_on_signal(
     and its updates: up to about a minute (TD-MPC plans each of its 500 env steps), and a few minutes once,
     for SkiMo's catch-up round after its warm-up.
 
-    During an evaluation or at the start of one (:meth:`EnvStepEvalCallback.evaluate`), and at a second
-    SIGINT, the run stops at once (KeyboardInterrupt) and keeps its last checkpoint. A second SIGTERM changes
-    nothing, as an interrupted grid sends two (the cancel of its task and its own). A stop requested in the
-    last rollout lets the run finish. Outside the main thread it does nothing.
+    An evaluation in progress is abandoned first (:class:`EvaluationAbandoned`), and one due later in the
+    rollout is skipped: the resumed run makes the one at the last multiple of ``eval_freq`` before its
+    checkpoint (:meth:`EnvStepEvalCallback.evaluate`; an earlier one is lost only if ``eval_freq`` is shorter
+    than a rollout). So a stop in the last rollout lets the run finish, unless it left out an evaluation: then
+    the run stops after its final checkpoint (TrainingStopped as the context exits). At a second SIGINT the
+    run stops at once (KeyboardInterrupt) and keeps its last checkpoint. A second SIGTERM changes nothing, as
+    an interrupted grid sends two (the cancel of its task and its own). Outside the main thread it does
+    nothing.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -303,15 +337,19 @@ def stop_at_checkpoint_on_signal(
 
     def request_stop(signum: int, _frame: object) -> None:
         repeated_ctrl_c = checkpoint.stop_requested and signum == signal.SIGINT
-        if repeated_ctrl_c or (evaluation is not None and evaluation.evaluating):
+        if repeated_ctrl_c:
             raise KeyboardInterrupt
-        if not checkpoint.stop_requested:
-            checkpoint.stop_requested = True
-            if evaluation is not None:
-                evaluation.stop_requested = True
-            # to the file descriptor: print() would fail if the signal came in the middle of another print
-            with contextlib.suppress(OSError):
-                os.write(2, STOPPING_MESSAGE)
+        if checkpoint.stop_requested:
+            return
+        checkpoint.stop_requested = True
+        evaluating = evaluation is not None and evaluation.evaluating
+        if evaluation is not None:
+            evaluation.stop_requested = True
+        # to the file descriptor: print() would fail if the signal came in the middle of another print
+        with contextlib.suppress(OSError):
+            os.write(2, ABANDONING_MESSAGE if evaluating else STOPPING_MESSAGE)
+        if evaluating:
+            raise EvaluationAbandoned
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -319,3 +357,8 @@ def stop_at_checkpoint_on_signal(
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    if evaluation is not None and evaluation.left_to_the_resumed_run:  # a stop in the last rollout
+        raise TrainingStopped(
+            f"stopped after the checkpoint of {checkpoint._saved_at} env steps in {checkpoint.save_path}, "
+            f"before its evaluation; `--resume {checkpoint.save_path}` makes it"
+        )

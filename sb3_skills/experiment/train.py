@@ -284,12 +284,13 @@ def _train(args: argparse.Namespace, run_lock: contextlib.ExitStack) -> Path:
         raise
     remaining = n_timesteps if state is None else n_timesteps - model.num_timesteps
     try:
-        if remaining > 0:
+        # a run resumed at its end learns for 0 env steps, to make an evaluation that a stop left out
+        if remaining > 0 or state is not None:
             with _stop_on_signal(callbacks):
-                model.learn(remaining, callback=callbacks, reset_num_timesteps=state is None)
+                model.learn(max(remaining, 0), callback=callbacks, reset_num_timesteps=state is None)
     except TrainingStopped:
         raise
-    except KeyboardInterrupt:  # at an evaluation, or a second Ctrl-C
+    except KeyboardInterrupt:  # a second Ctrl-C
         raise KeyboardInterrupt(_what_is_kept(run_dir, "last checkpoint")) from None
     except NonFiniteError as err:
         kept = _what_is_kept(run_dir, "last good checkpoint")
